@@ -1,0 +1,167 @@
+"""The ``featherfall`` command.  Parses, calls one library function, prints.
+
+Bad input gets one line on stderr (``error: <where>: <problem>``) and exit status 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Controllable motion of leaves and feathers in air (Shi et al. 2005 and beyond).")
+
+
+def _fail(message: str, code: int = 2) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+class _RichProgress:
+    """Progress display for long builds (a bar on a terminal, plain lines otherwise)."""
+
+    def __init__(self, quiet: bool = False):
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.console = Console(stderr=True, quiet=quiet)
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TimeElapsedColumn(), console=self.console, transient=False)
+        self.task = None
+
+    def __enter__(self):
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self.bar.__exit__(*exc)
+
+    def start(self, total, label=""):
+        self.task = self.bar.add_task(label, total=total)
+
+    def set_total(self, total):
+        if self.task is not None:
+            self.bar.update(self.task, total=total)
+
+    def advance(self, n=1):
+        if self.task is not None and n:
+            self.bar.advance(self.task, n)
+
+    def message(self, text):
+        self.bar.console.log(text)
+
+
+@app.command("build-db")
+def build_db(
+    out: Path = typer.Option(..., "--out", help="Output database file (.npz); written atomically."),
+    preset: str = typer.Option("default", help="tiny | default | large"),
+    style: Optional[str] = typer.Option(None, help="Motion style: streamline | feather | leaf (default feather)."),
+    workers: int = typer.Option(2, help="Dask worker processes on a local cluster; 0 runs in this process."),
+    scheduler: Optional[str] = typer.Option(None, help="Address of a running Dask scheduler (tcp://host:8786)."),
+    until_saturated: bool = typer.Option(False, "--until-saturated",
+                                         help="Add simulations until few new segments are novel."),
+    config: Optional[Path] = typer.Option(None, help="TOML file overriding preset fields (and [[vortex]] tables)."),
+    res: Optional[int] = typer.Option(None, help="Grid cells per axis (overrides the preset)."),
+    simulations: Optional[int] = typer.Option(None, help="Number of simulations (overrides the preset)."),
+    frames: Optional[int] = typer.Option(None, help="Frames per simulation (overrides the preset)."),
+    seed: Optional[int] = typer.Option(None, help="Seed of the generator that draws force fields."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress display."),
+) -> None:
+    """Build a motion database: gas simulations, traced trajectories, segments, SVD, trees (§3)."""
+    from .database.build import OutputError, build_database
+    from .database.config import ConfigError, make_config
+
+    if workers < 0:
+        _fail(f"--workers: must be >= 0, got {workers}")
+    try:
+        cfg = make_config(preset, style=style, config_file=config, res=res, simulations=simulations,
+                          frames=frames, seed=seed)
+        from .database.build import check_output
+
+        check_output(out)
+    except (ConfigError, OutputError) as exc:
+        _fail(str(exc))
+    try:
+        with _RichProgress(quiet) as prog:
+            rep = build_database(cfg, out, workers=workers, scheduler=scheduler, until_saturated=until_saturated,
+                                 progress=prog)
+    except KeyboardInterrupt:
+        typer.echo(f"interrupted: finished simulations are kept in {out}.partial; rerun the same command to "
+                   "resume", err=True)
+        raise typer.Exit(130)
+    except (OutputError, OSError) as exc:
+        _fail(str(exc))
+    i = rep.info
+    typer.echo(f"wrote {out}: {i['segments']} segments in {len(i['groups'])} groups from {i['trajectories']} "
+               f"trajectories of {i['simulations']} simulations ({i['bytes'] / 1e6:.2f} MB, "
+               f"{i['build_seconds']:.1f} s; resumed {rep.resumed}, simulated {rep.simulated})")
+
+
+@app.command("db-info")
+def db_info(
+    path: Optional[Path] = typer.Argument(None, help="Database file; default: the shipped feather database."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Summarise a motion database (counts, groups, SVD ranks and errors, trees, saturation)."""
+    from .database.store import DatabaseFormatError, MotionDatabase
+
+    try:
+        info = MotionDatabase.load(path).info()
+    except DatabaseFormatError as exc:
+        _fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps(info, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    con.print(f"[bold]{info['path']}[/bold]  format {info['format_version']}, style [bold]{info['style']}[/bold], "
+              f"preset {info['preset']}, {info['res']}³ grid, {info['fps']:g} fps")
+    con.print(f"{info['simulations']} simulations, {info['trajectories']} trajectories, {info['segments']} segments,"
+              f" {info['bytes'] / 1e6:.2f} MB, built in {info['build_seconds']:.1f} s; "
+              f"{100 * (info['annotation_share_vortex'] or 0):.1f}% of points annotated vortex")
+    t = Table("length", "segments", "rank", "energy kept", "rms error (m)", "max error (m)", "tree depth")
+    for g in info["groups"]:
+        e = g["reconstruction_error_m"]
+        t.add_row(str(g["length"]), str(g["segments"]), str(g["rank"]), f"{g['energy_kept']:.5f}",
+                  f"{e['rms']:.4f}", f"{e['max']:.4f}", str(g["tree_depth"]))
+    con.print(t)
+    sat = info.get("saturation")
+    if sat:
+        con.print(f"saturation (novel = farther than {sat['threshold_m']} m RMS; stop below "
+                  f"{100 * sat['fraction']:.0f}%): " + ", ".join(
+                      f"{c['simulations']}: {100 * c['novel_fraction']:.0f}%" for c in sat["curve"])
+                  + (" — saturated" if sat["saturated"] else " — not saturated (max_simulations reached)"))
+
+
+@app.command("plot-db")
+def plot_db(
+    path: Optional[Path] = typer.Argument(None, help="Database file; default: the shipped feather database."),
+    out: Path = typer.Option(Path("trajectories.png"), "--out", help="PNG to write."),
+    max_segments: int = typer.Option(400, help="At most this many segments drawn."),
+) -> None:
+    """Draw database segments where they were traced, coloured by annotation (vortex / laminar)."""
+    from .database.build import OutputError, check_output
+    from .database.plot import plot_database
+    from .database.store import DatabaseFormatError, MotionDatabase
+
+    try:
+        check_output(out)
+        db = MotionDatabase.load(path)
+    except (DatabaseFormatError, OutputError) as exc:
+        _fail(str(exc))
+    plot_database(db, out, max_segments=max_segments)
+    typer.echo(f"wrote {out}")
+
+
+def main() -> None:  # pragma: no cover - entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

@@ -1,0 +1,1 @@
+"""The motion database (§3): simulations, traced trajectories, segments, SVD, trees."""

@@ -1,0 +1,70 @@
+"""Pictures of a motion database: traced segments coloured by annotation (§3.1)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .store import MotionDatabase
+
+COLOURS = {0: "#2b6cb0", 1: "#e53e3e"}  # laminar blue, vortex red
+
+
+def plot_database(db: MotionDatabase, out: Path, *, max_segments: int = 400, seed: int = 0) -> Path:
+    """Write a PNG with a 3D view and a side view (x–y) of up to ``max_segments``
+    segments, placed where they were traced, each piece coloured by its annotation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    rng = np.random.default_rng(seed)
+    pieces, labels = [], []
+    total = sum(g.n for g in db.groups)
+    for g in db.groups:
+        k = max(1, round(max_segments * g.n / max(total, 1)))
+        idx = np.sort(rng.choice(g.n, size=min(k, g.n), replace=False))
+        pts = g.world(idx)
+        ann = g.annotation[idx]
+        for p, a in zip(pts, ann):
+            pieces.append(np.stack([p[:-1], p[1:]], axis=1))
+            labels.append(np.maximum(a[:-1], a[1:]))
+    segs = np.concatenate(pieces) if pieces else np.zeros((0, 2, 3))
+    lab = np.concatenate(labels) if labels else np.zeros(0, int)
+    colours = [COLOURS[int(v)] for v in lab]
+    lo, hi = np.asarray(db.meta["config"]["domain"][0]), np.asarray(db.meta["config"]["domain"][1])
+
+    fig = plt.figure(figsize=(13, 6), dpi=110)
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    # world Y is up: draw (x, z, y) so matplotlib's vertical axis is Y
+    ax.add_collection3d(Line3DCollection(segs[:, :, [0, 2, 1]], colors=colours, linewidths=0.7, alpha=0.8))
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[2], hi[2])
+    ax.set_zlim(lo[1], hi[1])
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_zlabel("y, up (m)")
+    ax.set_title("segments where traced")
+    ax2 = fig.add_subplot(1, 2, 2)
+    ax2.add_collection(LineCollection(segs[:, :, [0, 1]], colors=colours, linewidths=0.7, alpha=0.8))
+    ax2.set_xlim(lo[0], hi[0])
+    ax2.set_ylim(lo[1], hi[1])
+    ax2.set_aspect("equal")
+    ax2.set_xlabel("x (m)")
+    ax2.set_ylabel("y, up (m)")
+    ax2.set_title("side view")
+    from matplotlib.lines import Line2D
+
+    share = db.meta.get("annotation_share_vortex") or 0.0
+    ax2.legend(handles=[Line2D([], [], color=COLOURS[1], label=f"vortex ({100 * share:.0f}% of points)"),
+                        Line2D([], [], color=COLOURS[0], label="laminar")], loc="upper right")
+    fig.suptitle(f"{db.path.name}: style {db.style}, {db.meta['simulations']} simulations, "
+                 f"{db.meta['segments']} segments ({len(segs) and len(pieces)} drawn)")
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
