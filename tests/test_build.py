@@ -70,11 +70,13 @@ def test_segments_reconstruct_their_source_trajectories(tiny_db):
         pick = np.linspace(0, g.n - 1, 15).astype(int)
         world = g.world(pick)
         for w, i in zip(world, pick):
-            sim, traj, start = g.source[i]
-            truth = sims[int(sim)].trajectories[int(traj)][start:start + g.length]
+            sim, traj, frame = (int(v) for v in g.source[i])
+            start = frame - int(sims[sim].release[traj])  # source frames count from the simulation's frame 0
+            assert start >= 0
+            truth = sims[sim].trajectories[traj][start:start + g.length]
             err = np.linalg.norm(w - truth, axis=1).max()
             assert err <= gi["reconstruction_error_m"]["max"] + 1e-4
-            np.testing.assert_array_equal(g.annotation[i], sims[int(sim)].annotations[int(traj)][start:start + g.length])
+            np.testing.assert_array_equal(g.annotation[i], sims[sim].annotations[traj][start:start + g.length])
 
 
 def test_yaw_matrix_matches_canonicalize():
@@ -181,3 +183,27 @@ def test_no_pickles_in_file(tiny_db):
             with z.open(name) as fh:
                 header = fh.read(128)
             assert b"'O'" not in header and b"|O" not in header, name
+
+
+def test_connection_table_stored_for_top_level_representatives(tiny_db):
+    from featherfall.database.connect import connection_cost
+
+    db = MotionDatabase.load(tiny_db)
+    conn = db.meta["connection"]
+    cost = db.array("connect/cost")
+    groups, nodes, segs = (db.array(f"connect/rep_{k}") for k in ("group", "node", "segment"))
+    assert cost.shape == (conn["representatives"],) * 2 == (sum(len(g.tree.top_level_) for g in db.groups),) * 2
+    assert conn["vertical_only"] is True  # feather style: falling stays falling
+    for gi, node, seg in zip(groups, nodes, segs):
+        assert db.groups[gi].tree.node_representative_[node] == seg
+    w = conn["window"]
+    rng = np.random.default_rng(0)
+    for i, j in rng.integers(0, len(cost), size=(20, 2)):
+        a = db.groups[groups[i]].canonical(segs[i])[0][-w:]
+        b = db.groups[groups[j]].canonical(segs[j])[0][:w]
+        r, t, c = connection_cost(a, b, method="pca", vertical_only=True)
+        if c <= conn["threshold_m"]:
+            assert cost[i, j] == pytest.approx(c, rel=1e-9)
+            np.testing.assert_allclose(db.array("connect/rotation")[i, j], r, atol=1e-6)
+        else:
+            assert np.isinf(cost[i, j])

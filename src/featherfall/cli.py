@@ -131,6 +131,11 @@ def db_info(
         t.add_row(str(g["length"]), str(g["segments"]), str(g["rank"]), f"{g['energy_kept']:.5f}",
                   f"{e['rms']:.4f}", f"{e['max']:.4f}", str(g["tree_depth"]))
     con.print(t)
+    conn = info.get("connection")
+    if conn:
+        con.print(f"connection table: {conn['representatives']} top-level representatives, window {conn['window']} "
+                  f"frames, {conn['method']} fit{' about the vertical only' if conn['vertical_only'] else ''}, "
+                  f"{100 * conn['connectible_share']:.0f}% of pairs connectible (cost <= {conn['threshold_m']} m)")
     sat = info.get("saturation")
     if sat:
         con.print(f"saturation (novel = farther than {sat['threshold_m']} m RMS; stop below "

@@ -23,6 +23,7 @@ import numpy as np
 
 from .compress import SegmentBasis, canonicalize
 from .config import BuildConfig
+from .connect import connection_table
 from .segment import Segment, default_group_lengths, group_segments, segment_trajectories
 from .simulate import SimulationResult, run_simulation
 from .store import FORMAT_VERSION, SegmentGroup, save_database
@@ -153,14 +154,15 @@ class _Runner:
 def _canonical_groups(config: BuildConfig, results: list[SimulationResult]):
     """Segment every trajectory, group by length, canonicalise (§3.2).
 
-    Returns {length: dict(points (n, L, 3) canonical, source (n, 3), origin (n, 3), yaw (n,), annotation (n, L))}.
+    Returns {length: dict(points (n, L, 3) canonical, source (n, 3): simulation, trajectory, first frame
+    (in simulation frames), origin (n, 3), yaw (n,), annotation (n, L))}.
     """
     trajs, labs, owners = [], [], []
     for r in results:
         for j, (t, a) in enumerate(zip(r.trajectories, r.annotations)):
             trajs.append(np.asarray(t, float))
             labs.append(a)
-            owners.append((r.index, j))
+            owners.append((r.index, j, 0 if r.release is None else int(r.release[j])))
     segs = segment_trajectories(trajs, min_length=config.min_segment, max_length=config.max_segment)
     lengths = default_group_lengths(config.min_segment, config.max_segment, config.n_groups)
     grouped = group_segments(segs, group_lengths=lengths)
@@ -176,7 +178,8 @@ def _canonical_groups(config: BuildConfig, results: list[SimulationResult]):
             canon[i], _, yaw[i] = canonicalize(pts[i])
         out[length] = {
             "points": canon,
-            "source": np.array([(*owners[s.trajectory], s.start) for s in gs], np.int64),
+            "source": np.array([(owners[s.trajectory][0], owners[s.trajectory][1],
+                                 owners[s.trajectory][2] + s.start) for s in gs], np.int64),
             "origin": pts[:, 0, :],
             "yaw": yaw,
             "annotation": np.stack([labs[s.trajectory][s.start:s.start + length] for s in gs]),
@@ -223,6 +226,35 @@ def _compress_and_cluster(config: BuildConfig, grouped: dict, progress: Callable
                           "tree_depth": int(tree.depth_), "tree_nodes": int(tree.n_nodes),
                           "top_level": int(len(tree.top_level_))})
     return groups, summaries
+
+
+def representative_connections(config: BuildConfig, groups: list[SegmentGroup]) -> tuple[dict, dict]:
+    """The §4 lookup table over the top-level representatives of every group.
+
+    Returns (header entry, arrays under ``connect/``): for representative k its group,
+    tree node and segment index; cost[i, j] (m, +inf = not connectible) and the rigid
+    transform (rotation, translation) that lays the head window of j onto the tail window
+    of i, all in the canonical frames of the stored segments.
+    """
+    rep_group, rep_node, rep_seg, shapes = [], [], [], []
+    for gi, g in enumerate(groups):
+        for node in g.tree.top_level_:
+            seg = int(g.tree.node_representative_[node])
+            rep_group.append(gi)
+            rep_node.append(int(node))
+            rep_seg.append(seg)
+            shapes.append(g.canonical(seg)[0])
+    vertical = config.connection_vertical_only if config.connection_vertical_only is not None \
+        else config.style != "streamline"
+    cost, rot, trans = connection_table(shapes, config.connection_window, method="pca", vertical_only=vertical,
+                                        threshold=config.connection_threshold_m)
+    meta = {"window": config.connection_window, "method": "pca", "vertical_only": vertical,
+            "threshold_m": config.connection_threshold_m, "representatives": len(shapes),
+            "connectible_share": float(np.isfinite(cost).mean()) if len(shapes) else 0.0}
+    arrays = {"connect/rep_group": np.array(rep_group, np.int32), "connect/rep_node": np.array(rep_node, np.int32),
+              "connect/rep_segment": np.array(rep_seg, np.int32), "connect/cost": cost,
+              "connect/rotation": rot.astype(np.float32), "connect/translation": trans.astype(np.float32)}
+    return meta, arrays
 
 
 @dataclass
@@ -332,8 +364,11 @@ def build_database(config: BuildConfig, out: str | Path, *, workers: int = 2, sc
         "peak_memory_bytes": _maxrss_bytes() + (max(worker_rss) if worker_rss and workers else 0),
         "connection": None,
     }
+    prog.message("connection-cost table between top-level representatives (Eq. 1)")
+    conn_meta, conn_arrays = representative_connections(config, groups)
+    meta["connection"] = conn_meta
     prog.message(f"writing {out}")
-    size = save_database(out, meta, groups)
+    size = save_database(out, meta, groups, conn_arrays)
     partial.remove()
     from .store import MotionDatabase
 

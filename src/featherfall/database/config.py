@@ -52,7 +52,7 @@ class RandomForces(_Strict):
 
     vortices: tuple[int, int] = (2, 5)  # inclusive count range
     vortex_half_length: tuple[float, float] = (0.3, 1.0)  # m
-    vortex_peak_accel: tuple[float, float] = (0.4, 1.5)  # m/s^2 at one core radius from the axis
+    vortex_peak_accel: tuple[float, float] = (0.8, 2.5)  # m/s^2 at one core radius from the axis
     vortex_core_radius: tuple[float, float] = (0.15, 0.4)  # m
     vortex_duration: tuple[float, float] = (3.0, 9.0)  # s, FWHM (the paper reports ~7 s on average)
     winds: tuple[int, int] = (1, 3)
@@ -80,15 +80,20 @@ class BuildConfig(_Strict):
     confinement: float = Field(0.3, ge=0)
     air_damping: float = Field(0.15, ge=0, description="1/s, linear decay of the air velocity")
     tracer_substeps: int = Field(2, ge=1)
-    vortex_threshold: float = Field(0.05, ge=0, description="m/s^2, annotation rule")
+    warmup: float = Field(1.0, ge=0, description="s simulated before frame 0")
+    release_interval: float = Field(3.0, ge=0, description="s between tracer waves; 0: one wave at frame 0")
+    vortex_threshold: float = Field(0.3, ge=0, description="m/s^2, annotation rule")
     forces: RandomForces = RandomForces()
     extra_vortices: tuple[VortexSpec, ...] = ()
     min_segment: int = Field(20, ge=3, description="frames")
     max_segment: int = Field(60, ge=4, description="frames")
     n_groups: int = Field(5, ge=1)
     svd_energy: float = Field(0.999, gt=0, le=1)
-    tree_initial_clusters: int = Field(8, ge=1)
+    tree_initial_clusters: int = Field(16, ge=1)
     tree_branching: int = Field(2, ge=2)
+    connection_window: int = Field(5, ge=2, description="frames of overlap between consecutive segments")
+    connection_threshold_m: float = Field(0.05, gt=0, description="RMS cost above which pairs are not connectible")
+    connection_vertical_only: bool | None = Field(None, description="None: on for styles with gravity")
     saturation_threshold_m: float = Field(0.08, gt=0, description="RMS distance that makes a segment new")
     saturation_fraction: float = Field(0.1, gt=0, lt=1)
     saturation_batch: int = Field(2, ge=1)
@@ -120,6 +125,8 @@ class BuildConfig(_Strict):
             raise ValueError("domain: must be a cube (the grid has cubic cells and equal resolution per axis)")
         if self.max_segment <= self.min_segment:
             raise ValueError("max_segment: must exceed min_segment")
+        if self.connection_window >= self.min_segment:
+            raise ValueError("connection_window: must be shorter than min_segment")
         return self
 
     @property

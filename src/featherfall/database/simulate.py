@@ -30,6 +30,7 @@ class SimulationResult:
     obstacles: list[Obstacle]
     seconds: float
     stats: dict = field(default_factory=dict)
+    release: np.ndarray | None = None  # (n_traj,) int64: frame at which each trajectory was released
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat arrays (no pickles) for a partial-result file."""
@@ -38,7 +39,9 @@ class SimulationResult:
         lab = np.concatenate(self.annotations) if self.annotations else np.zeros(0, np.uint8)
         meta = {"index": self.index, "forces": self.forces.to_dict(),
                 "obstacles": [o.to_dict() for o in self.obstacles], "seconds": self.seconds, "stats": self.stats}
+        release = np.zeros(len(lengths), np.int64) if self.release is None else np.asarray(self.release, np.int64)
         return {"lengths": lengths, "points": pts.astype(np.float32), "labels": lab.astype(np.uint8),
+                "release": release,
                 "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
 
     @classmethod
@@ -49,14 +52,18 @@ class SimulationResult:
         trajs = [d["points"][a:b] for a, b in zip(starts, ends)]
         labs = [d["labels"][a:b] for a, b in zip(starts, ends)]
         return cls(meta["index"], trajs, labs, ForceField.from_dict(meta["forces"]),
-                   [obstacle_from_dict(o) for o in meta["obstacles"]], meta["seconds"], meta.get("stats", {}))
+                   [obstacle_from_dict(o) for o in meta["obstacles"]], meta["seconds"], meta.get("stats", {}),
+                   np.asarray(d["release"], np.int64))
 
 
 def run_simulation(config: BuildConfig, index: int) -> SimulationResult:
     """Simulate, trace and annotate simulation ``index`` of ``config``.
 
-    The gas runs one step per frame (dt = 1/fps); the tracers advance between
-    consecutive fields with the air velocity linear in time over the frame.
+    The gas runs one step per frame (dt = 1/fps), first ``warmup`` seconds unrecorded
+    so that the drawn forces have set the air moving; the tracers advance between
+    consecutive fields with the air velocity linear in time over the frame.  A wave of
+    tracers is released from the seed voxels at frame 0 and, when ``release_interval``
+    is positive, again every ``release_interval`` seconds (see docs/design.md).
     """
     t_start = time.perf_counter()
     forces, obstacles = draw_simulation(config, index)
@@ -70,22 +77,37 @@ def run_simulation(config: BuildConfig, index: int) -> SimulationResult:
     tracer = TracerModel.for_style(config.style)
     dx = grid.dx
 
-    x = seed_points(res, lo, hi, config.seed_stride, solid)
-    rec = TrajectoryRecorder(len(x), config.frames)
-    v = tracer.initial_velocity(np.zeros_like(x))
-    alive = inside(x, lo, hi, solid, dx)
-    rec.record(x, alive, annotate(x, 0.0, forces, dx, config.vortex_threshold))
+    seeds = seed_points(res, lo, hi, config.seed_stride, solid)
+    warm = int(round(config.warmup * config.fps))
+    every = int(round(config.release_interval * config.fps))
+    release_frames = [0] if every <= 0 else list(range(0, config.frames - config.min_segment, every))
+    waves: list[tuple[int, TrajectoryRecorder]] = []
+    x = np.zeros((0, 3))
+    v = np.zeros((0, 3))
     damping = float(np.exp(-config.air_damping * config.dt))
     max_speed = 0.0
-    for frame in range(1, config.frames):
-        t0 = (frame - 1) * config.dt
+    for step in range(1, warm + config.frames):
+        frame = step - warm  # the recorded frame this step ends on (negative: warm-up)
+        t0 = (step - 1) * config.dt
         prev = (sim.u.copy(), sim.v.copy(), sim.w.copy())
+        if frame - 1 in release_frames:  # release a wave at the start of this step
+            rec = TrajectoryRecorder(len(seeds), config.frames - (frame - 1))
+            air0 = sample_velocity(*prev, dx, lo, np.ascontiguousarray(seeds))
+            rec.record(seeds, inside(seeds, lo, hi, solid, dx), annotate(seeds, t0, forces, dx,
+                                                                         config.vortex_threshold))
+            waves.append((frame - 1, rec))
+            x = np.concatenate([x, seeds])
+            v = np.concatenate([v, tracer.initial_velocity(air0)])
         force = forces.evaluate(centres, t0).reshape(*res, 3)
         sim.step(force)
         if damping != 1.0:
             sim.u *= damping
             sim.v *= damping
             sim.w *= damping
+        max_speed = max(max_speed, float(np.abs(sim.u).max()), float(np.abs(sim.v).max()),
+                        float(np.abs(sim.w).max()))
+        if frame < 1 or not waves:
+            continue
         cur = (sim.u, sim.v, sim.w)
 
         def air(points, s, prev=prev, cur=cur):
@@ -96,22 +118,26 @@ def run_simulation(config: BuildConfig, index: int) -> SimulationResult:
             b = sample_velocity(*cur, dx, lo, p)
             return (1.0 - s) * a + s * b
 
-        live = rec.alive.copy()
-        xn, vn = x.copy(), v.copy()
+        live = np.concatenate([r.alive for _, r in waves])
         if live.any():
-            xn[live], vn[live] = tracer.advance(x[live], v[live], air, config.dt, config.tracer_substeps)
-        x, v = xn, vn
+            x[live], v[live] = tracer.advance(x[live], v[live], air, config.dt, config.tracer_substeps)
         ok = inside(x, lo, hi, solid, dx) & live
-        t1 = frame * config.dt
+        t1 = step * config.dt
         labels = np.zeros(len(x), np.uint8)
         if ok.any():
             labels[ok] = annotate(x[ok], t1, forces, dx, config.vortex_threshold)
-        rec.record(x, ok, labels)
-        max_speed = max(max_speed, float(np.abs(sim.u).max()), float(np.abs(sim.v).max()),
-                        float(np.abs(sim.w).max()))
-        if not rec.alive.any():
+        for k, (_, r) in enumerate(waves):
+            sl = slice(k * len(seeds), (k + 1) * len(seeds))
+            r.record(x[sl], ok[sl], labels[sl])
+        if not ok.any() and frame > release_frames[-1]:
             break
-    trajs, labs = rec.finish(min_points=2)
-    stats = {"max_air_speed": max_speed, "seeds": int(len(rec.length)),
+    trajs, labs, release = [], [], []
+    for start, r in waves:
+        t_, l_ = r.finish(min_points=2)
+        trajs += t_
+        labs += l_
+        release += [start] * len(t_)
+    stats = {"max_air_speed": max_speed, "seeds": int(len(seeds)), "waves": len(waves),
              "mean_length": float(np.mean([len(t) for t in trajs])) if trajs else 0.0}
-    return SimulationResult(index, trajs, labs, forces, obstacles, time.perf_counter() - t_start, stats)
+    return SimulationResult(index, trajs, labs, forces, obstacles, time.perf_counter() - t_start, stats,
+                            np.asarray(release, np.int64))

@@ -8,7 +8,7 @@ Layout (format version 1)::
     group{k}/mean                 (3L,)        float64  SVD mean of canonical segments
     group{k}/basis                (r, 3L)      float64  orthonormal SVD basis rows
     group{k}/coeffs               (n, r)       float32  per-segment coefficients
-    group{k}/source               (n, 3)       int32    simulation, trajectory (within it), start frame
+    group{k}/source               (n, 3)       int32    simulation, trajectory (within it), first frame
     group{k}/origin               (n, 3)       float32  world position of the segment's first point
     group{k}/yaw                  (n,)         float32  canonical heading (compress.canonicalize)
     group{k}/annotation           (n, L)       uint8    0 laminar, 1 vortex per point

@@ -1,0 +1,28 @@
+"""`make bench`: every benchmark, one JSON line per case on stdout."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+CASES = [
+    [sys.executable, str(HERE / "gas_step.py"), "--res", "64", "--steps", "20"],
+    [sys.executable, str(HERE / "tree_search.py")],
+    [sys.executable, str(HERE / "build_db.py"), "--preset", "tiny", "--workers", "2", "--reference-workers", "0"],
+    [sys.executable, str(HERE / "build_db.py"), "--preset", "default", "--workers", "2"],
+]
+
+
+def main() -> int:
+    failed = 0
+    for cmd in CASES:
+        r = subprocess.run(cmd)
+        failed += r.returncode != 0
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
