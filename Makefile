@@ -14,11 +14,14 @@ demo: setup
 	$(VENV)/bin/featherfall build-db --preset tiny --out $(OUT)/tiny.npz --workers 2
 	$(VENV)/bin/featherfall db-info $(OUT)/tiny.npz
 	$(VENV)/bin/featherfall plot-db $(OUT)/tiny.npz --out $(OUT)/trajectories.png
+	@for s in two_constraints helix maze; do \
+	  $(VENV)/bin/featherfall plan scenes/$$s.toml --out $(OUT)/$$s || exit $$?; done
 	@echo
 	@echo "demo outputs:"
-	@echo "  database:     $(OUT)/tiny.npz      (featherfall db-info $(OUT)/tiny.npz --json)"
-	@echo "  picture:      $(OUT)/trajectories.png  (traced segments, red = vortex, blue = laminar)"
-	@echo "  shipped databases: $$($(PY) -c 'from featherfall.database.store import shipped_database as s; print(s("feather"), s("leaf"))')"
+	@echo "  tiny database:          $(OUT)/tiny.npz  (featherfall db-info $(OUT)/tiny.npz --json)"
+	@echo "  traced trajectories:    $(OUT)/trajectories.png  (red = vortex, blue = laminar)"
+	@for s in two_constraints helix maze; do \
+	  echo "  planned $$s: $(OUT)/$$s/plan.png  $(OUT)/$$s/plan.npz  $(OUT)/$$s/report.json"; done
 
 test: setup
 	$(PY) -m pytest -q $(PYTEST_ARGS)

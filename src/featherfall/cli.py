@@ -164,6 +164,52 @@ def plot_db(
     typer.echo(f"wrote {out}")
 
 
+@app.command("plan")
+def plan(
+    scene: Path = typer.Argument(..., help="Scene file (.toml); see docs/scenes.md."),
+    out: Path = typer.Option(..., "--out", help="Output folder: plan.npz, report.json, plan.png."),
+    db: Optional[Path] = typer.Option(None, "--db", help="Motion database; default: the shipped one of the "
+                                                         "scene's style."),
+    workers: int = typer.Option(1, help="Objects planned in parallel by this many processes."),
+    time_limit: float = typer.Option(5.0, "--time-limit", help="Seconds per RRT attempt of one portion."),
+    picture: bool = typer.Option(True, "--picture/--no-picture", help="Also write DIR/plan.png."),
+) -> None:
+    """Plan every object's path through its constraints with database segments (§4)."""
+    from .database.store import DatabaseFormatError
+    from .planning import PlanningError, plan_scene, write_plan
+    from .scene import SceneError, load_scene
+
+    if workers < 1:
+        _fail(f"--workers: must be >= 1, got {workers}")
+    if out.exists() and not out.is_dir():
+        _fail(f"--out {out}: exists and is not a folder")
+    try:
+        sc = load_scene(scene)
+    except SceneError as exc:
+        _fail(str(exc))
+    try:
+        with _RichProgress() as prog:
+            prog.start(len(sc.objects), "objects planned")
+            result = plan_scene(sc, db, workers=workers, time_limit=time_limit,
+                                progress=lambda i, n: prog.advance(1))
+    except (DatabaseFormatError, PlanningError) as exc:
+        _fail(str(exc))
+    npz, rep = write_plan(result, out)
+    if picture:
+        from .planning.plot import plot_plan
+
+        plot_plan(sc, result.positions, result.annotations, result.names, out / "plan.png")
+    r = result.report
+    typer.echo(f"wrote {npz} and {rep}: {r['objects']} objects, status {r['status']}, "
+               f"{sum(c['satisfied'] for c in r['constraints'])}/{len(r['constraints'])} constraints met, "
+               f"{r['timings']['total']:.1f} s")
+    if r["status"] == "failed":
+        bad = [q for q in r["rrt"] if q["status"] == "failed"]
+        q = bad[0]
+        _fail(f"{scene}: object {q['object']!r}, frames {q['frames'][0]}-{q['frames'][1]}: no collision-free path "
+              f"found within the time limit (target walled in?); best effort written to {npz}, marked failed")
+
+
 def main() -> None:  # pragma: no cover - entry point
     app()
 

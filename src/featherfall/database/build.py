@@ -56,9 +56,12 @@ def _simulation_task(config_json: str, index: int, threads: int) -> dict[str, np
     """Dask task: one simulation, returned as plain arrays (the client writes the file)."""
     import numba
 
+    from threadpoolctl import threadpool_limits
+
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     cfg = BuildConfig.model_validate_json(config_json)
-    arrays = run_simulation(cfg, index).to_arrays()
+    with threadpool_limits(1):  # BLAS threads would fight Numba's workers (docs/design.md, gas)
+        arrays = run_simulation(cfg, index).to_arrays()
     arrays["maxrss"] = np.array([_maxrss_bytes()], np.int64)
     return arrays
 
@@ -138,8 +141,11 @@ class _Runner:
     def run(self, indices: list[int]) -> Iterable[tuple[int, dict[str, np.ndarray]]]:
         cfg_json = self.config.model_dump_json()
         if self.client is None:
+            from threadpoolctl import threadpool_limits
+
             for i in indices:
-                arrays = run_simulation(self.config, i).to_arrays()
+                with threadpool_limits(1):
+                    arrays = run_simulation(self.config, i).to_arrays()
                 arrays["maxrss"] = np.array([_maxrss_bytes()], np.int64)
                 yield i, arrays
             return

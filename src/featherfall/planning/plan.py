@@ -1,0 +1,337 @@
+"""Plan every object of a scene (§4, §7): portions, RRT, assembly, checks, report.
+
+An object's hard constraints split its motion into portions (Fig. 4): each position
+constraint is an anchor, each partial trajectory fixes its frames and anchors both of
+its ends.  Portions are planned in order, each starting with the velocity the previous
+one ended with, so position and velocity are continuous at every join.  Objects are
+independent (§4: "planned independently") and run in parallel; each draws its random
+numbers from ``default_rng([scene.seed, object index, portion, attempt])``, so a plan is
+the same whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..database.store import MotionDatabase, shipped_database
+from ..scene import Scene
+from .assemble import (MAX_SPEED_CHANGE, apply_velocity_constraints, blend, correct_ends, refine_chain, retime,
+                       smooth_joins, spread_discontinuity)
+from .library import SegmentLibrary
+from .problem import PortionProblem, Workspace
+from .rrt import BEST_EFFORT, FAILED, REACHED, StylisticRRT
+
+PLAN_FORMAT_VERSION = 1
+ATTEMPTS = 4
+
+
+class PlanningError(ValueError):
+    """A scene whose plan failed (e.g. a walled-in target); the best effort is still written."""
+
+
+@dataclass
+class ObjectPlan:
+    name: str
+    positions: np.ndarray  # (frames, 3)
+    annotations: np.ndarray  # (frames,) int8
+    portions: list[dict] = field(default_factory=list)
+
+
+def _workspace(scene: Scene, obj) -> Workspace:
+    lo, hi = np.asarray(scene.domain[0], float), np.asarray(scene.domain[1], float)
+    clearance = float(obj.clearance)
+    heights = [obj.start_position[1]]
+    for c in scene.constraints_for(obj.name):
+        if c.kind == "position":
+            heights.append(c.target[1])
+        elif c.kind == "path":
+            heights.append(float(np.min(c.target[:, 1])))
+    ground = max(0.0, min(clearance, min(heights) - lo[1] - 1e-6))
+    return Workspace(lo, hi, list(scene.obstacles), clearance, ground)
+
+
+def _anchors(scene: Scene, name: str):
+    """Sorted anchors (frame, point, kind) and the fixed frames of partial trajectories."""
+    anchors, fixed, velocity = [], {}, []
+    for c in scene.constraints_for(name):
+        if c.kind == "position":
+            anchors.append((c.frame, np.asarray(c.target, float)))
+        elif c.kind == "path":
+            f0, f1 = c.frames
+            for f in range(f0, f1 + 1):
+                fixed[f] = np.asarray(c.target_at(f), float)
+            anchors.append((f0, fixed[f0]))
+            anchors.append((f1, fixed[f1]))
+        elif c.kind == "velocity":
+            velocity.append(c)
+    merged = {}
+    for f, p in anchors:
+        merged.setdefault(f, p)
+    return sorted(merged.items(), key=lambda x: x[0]), fixed, velocity
+
+
+def _path_velocity(fixed: dict, f: int, fps: float, at_start: bool):
+    if at_start and f + 1 in fixed:
+        return (fixed[f + 1] - fixed[f]) * fps
+    if not at_start and f - 1 in fixed:
+        return (fixed[f] - fixed[f - 1]) * fps
+    return None
+
+
+def _plan_portion(lib: SegmentLibrary, rrt: StylisticRRT, prob: PortionProblem, seeds) -> tuple[np.ndarray,
+                                                                                             np.ndarray, dict]:
+    """Plan one portion, retrying with fresh seeds while the result is invalid."""
+    best = None
+    for attempt, seed in enumerate(seeds):
+        prob.seed = seed
+        res = rrt.plan(prob)
+        if res.placements:
+            refined = refine_chain(lib, res.placements)
+            world = spread_discontinuity([p for p, _ in refined], lib.window, prob.start,
+                                         prob.goal if res.status != FAILED else None)
+            pts, ann = blend(world, lib.window, [a for _, a in refined])
+            if res.status == FAILED:  # best effort: finish with a straight run to the goal
+                tail = np.linspace(pts[-1], prob.goal, max(2, prob.frames // 4))[1:]
+                pts = np.concatenate([pts, tail])
+                ann = np.concatenate([ann, np.zeros(len(tail), np.int8)])
+        else:
+            pts = np.linspace(prob.start, prob.goal, 2)
+            ann = np.zeros(2, np.int8)
+        pts, ann, speed_factor = retime(pts, ann, prob.frames)
+        pts = smooth_joins(pts)
+        pts = correct_ends(pts, lib.fps, prob.start, prob.goal, prob.start_velocity, prob.goal_velocity)
+        valid = prob.workspace.valid_polyline(pts)
+        info = {"status": res.status if valid or res.status == FAILED else FAILED, "branches": res.branches,
+                "connection_cost": res.connection_cost if np.isfinite(res.connection_cost) else None,
+                "seconds": res.seconds, "attempt": attempt, "segments": len(res.placements),
+                "speed_factor": speed_factor, "retime_within_bound": abs(speed_factor - 1) <= MAX_SPEED_CHANGE,
+                "collision_free": valid}
+        if valid and res.status != FAILED:
+            return pts, ann, info
+        rank = (res.status != FAILED, valid, -res.connection_cost if np.isfinite(res.connection_cost) else -1e9)
+        if best is None or rank > best[0]:
+            best = (rank, pts, ann, info)
+    _, pts, ann, info = best
+    info["status"] = FAILED if not info["collision_free"] or info["status"] == FAILED else info["status"]
+    return pts, ann, info
+
+
+def _free_tail(lib: SegmentLibrary, ws: Workspace, start: np.ndarray, velocity: np.ndarray, frames: int,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Unconstrained motion after the last constraint: database segments chained at random
+    (valid ones only); an object that reaches the ground rests there."""
+    ground = ws.lower[1] + ws.ground_clearance
+    if frames <= 0:
+        return np.zeros((0, 3)), np.zeros(0, np.int8)
+    if start[1] <= ground + 1e-3:
+        return np.repeat(start[None], frames, 0), np.zeros(frames, np.int8)
+    pts = [start[None]]
+    anns = [np.zeros(1, np.int8)]
+    total = 1
+    prev = None
+    R = np.eye(3)
+    t = start.copy()
+    while total < frames + 1:
+        cands = np.arange(lib.k) if prev is None else np.flatnonzero(np.isfinite(lib.cost[prev]))
+        rng.shuffle(cands)
+        placed = False
+        for j in cands[:20]:
+            if prev is None:
+                th = rng.uniform(0, 2 * np.pi)
+                Rj = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+                tj = pts[-1][-1] - Rj @ lib.shapes[j][0]
+            else:
+                Rj = R @ lib.rot[prev, j]
+                tj = R @ lib.trans[prev, j] + t
+            w = lib.shapes[j] @ Rj.T + tj
+            below = np.flatnonzero(w[:, 1] < ground)
+            stop = below[0] if len(below) else len(w)
+            cut = w[:stop] if stop > 0 else w[:1]
+            probe = ws.clearance_of(cut)
+            if np.all(probe >= -1e-9) or (len(below) and np.all(probe[:stop] >= -1e-9)):
+                skip = 1 if prev is None else lib.window
+                new = cut[skip:] if len(cut) > skip else cut[-1:]
+                if prev is not None:
+                    new = new - (w[lib.window - 1] - pts[-1][-1])  # keep the join continuous
+                pts.append(new)
+                anns.append(np.asarray(lib.annotations[j][skip:skip + len(new)], np.int8))
+                total += len(new)
+                prev, R, t = j, Rj, tj
+                placed = True
+                if len(below):
+                    landed = pts[-1][-1].copy()
+                    landed[1] = max(landed[1], ground)
+                    pts.append(np.repeat(landed[None], max(0, frames + 1 - total), 0))
+                    anns.append(np.zeros(max(0, frames + 1 - total), np.int8))
+                    total = frames + 1
+                break
+        if not placed:  # nowhere to go: hover in place
+            pts.append(np.repeat(pts[-1][-1:], frames + 1 - total, 0))
+            anns.append(np.zeros(frames + 1 - total, np.int8))
+            total = frames + 1
+    p = np.concatenate(pts)[1:frames + 1]
+    a = np.concatenate(anns)
+    a = np.pad(a, (0, max(0, len(p) + 1 - len(a))))[1:frames + 1]
+    return p, a
+
+
+def plan_object(scene: Scene, index: int, lib: SegmentLibrary, *, time_limit: float = 5.0,
+                max_branches: int = 4000) -> ObjectPlan:
+    """Plan one object through all its constraints (Fig. 4 portions)."""
+    obj = scene.objects[index]
+    ws = _workspace(scene, obj)
+    rrt = StylisticRRT(lib)
+    anchors, fixed, vel_constraints = _anchors(scene, obj.name)
+    frames = scene.frames
+    pos = np.zeros((frames, 3))
+    ann = np.zeros(frames, np.int8)
+    f_start = obj.start_frame
+    pos[:f_start + 1] = obj.start_position
+    portions = []
+    velocity = np.asarray(obj.start_velocity, float)
+    for f, p in fixed.items():
+        pos[f] = p
+    for k in range(len(anchors) - 1):
+        (fa, pa), (fb, pb) = anchors[k], anchors[k + 1]
+        if fb <= fa:
+            continue
+        if fa in fixed and fb in fixed and all(f in fixed for f in range(fa, fb + 1)):
+            velocity = _path_velocity(fixed, fb, scene.fps, at_start=False)
+            continue  # inside a partial trajectory: its points are the path
+        start_v = velocity if fa not in fixed else _path_velocity(fixed, fa, scene.fps, at_start=False)
+        goal_v = _path_velocity(fixed, fb, scene.fps, at_start=True) if fb in fixed else None
+        prob = PortionProblem(pa, fa, pb, fb, ws, start_velocity=start_v, goal_velocity=goal_v,
+                              time_limit=time_limit, max_branches=max_branches)
+        seeds = [np.random.SeedSequence([scene.seed, index, k, a]).generate_state(1)[0] for a in range(ATTEMPTS)]
+        pts, an, info = _plan_portion(lib, rrt, prob, seeds)
+        pos[fa:fb + 1] = pts
+        ann[fa:fb + 1] = an
+        velocity = (pts[-1] - pts[-2]) * scene.fps if len(pts) > 1 else velocity
+        portions.append({"object": obj.name, "portion": k, "frames": [int(fa), int(fb)], **info})
+    last = anchors[-1][0] if anchors else f_start
+    rng = np.random.default_rng([scene.seed, index, 1 << 20])
+    tail, tail_ann = _free_tail(lib, ws, pos[last], velocity, frames - 1 - last, rng)
+    pos[last + 1:] = tail
+    ann[last + 1:] = tail_ann
+    if vel_constraints:
+        pinned = [f for f, _ in anchors] + list(fixed) + [0, frames - 1]
+        pos = apply_velocity_constraints(pos, scene.fps, vel_constraints, pinned)
+    return ObjectPlan(obj.name, pos, ann, portions)
+
+
+# -- whole scenes -------------------------------------------------------------------------------
+
+_WORKER: dict = {}
+
+
+def _worker_init(db_path: str) -> None:
+    _WORKER["lib"] = SegmentLibrary.from_database(MotionDatabase.load(db_path))
+
+
+def _worker_plan(args) -> ObjectPlan:
+    scene, index, time_limit = args
+    return plan_object(scene, index, _WORKER["lib"], time_limit=time_limit)
+
+
+def database_for(scene: Scene, db_path: str | Path | None) -> Path:
+    if db_path is not None:
+        return Path(db_path)
+    return shipped_database(scene.style if scene.style in ("feather", "leaf") else "feather")
+
+
+@dataclass
+class Plan:
+    names: list[str]
+    fps: float
+    positions: np.ndarray  # (frames, n, 3)
+    velocities: np.ndarray
+    orientations: np.ndarray
+    annotations: np.ndarray
+    report: dict
+
+
+def velocities_of(positions: np.ndarray, fps: float) -> np.ndarray:
+    """(frames, n, 3) -> (frames, n, 3) m/s: central differences inside, one-sided at the ends."""
+    if len(positions) < 2:
+        return np.zeros_like(positions)
+    return np.gradient(positions, axis=0) * fps
+
+
+def plan_scene(scene: Scene, db_path: str | Path | None = None, *, workers: int = 1, time_limit: float = 5.0,
+               progress=None) -> Plan:
+    """Plan all objects of ``scene``; returns the Plan with its report (§4)."""
+    t0 = time.perf_counter()
+    path = database_for(scene, db_path)
+    db = MotionDatabase.load(path)
+    if db.style != scene.style:
+        raise PlanningError(f"database {path} holds style {db.style!r} but the scene asks for {scene.style!r}")
+    t_load = time.perf_counter()
+    n = len(scene.objects)
+    jobs = [(scene, i, time_limit) for i in range(n)]
+    if workers <= 1 or n == 1:
+        lib = SegmentLibrary.from_database(db)
+        plans = []
+        for i in range(n):
+            plans.append(plan_object(scene, i, lib, time_limit=time_limit))
+            if progress:
+                progress(i + 1, n)
+    else:
+        with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(str(path),)) as ex:
+            plans = []
+            for i, p in enumerate(ex.map(_worker_plan, jobs)):
+                plans.append(p)
+                if progress:
+                    progress(i + 1, n)
+    t_plan = time.perf_counter()
+    positions = np.stack([p.positions for p in plans], axis=1)
+    velocities = velocities_of(positions, scene.fps)
+    orientations = np.zeros((scene.frames, n, 4))
+    orientations[..., 0] = 1.0
+    annotations = np.stack([p.annotations for p in plans], axis=1).astype(np.int8)
+    from .report import build_report
+
+    report = build_report(scene, db, plans, positions, velocities,
+                          timings={"load_database": t_load - t0, "plan": t_plan - t_load})
+    report["timings"]["report"] = time.perf_counter() - t_plan
+    report["timings"]["total"] = time.perf_counter() - t0
+    report["database"] = str(path)
+    return Plan([p.name for p in plans], float(scene.fps), positions, velocities, orientations, annotations, report)
+
+
+def write_plan(plan: Plan, out_dir: str | Path) -> tuple[Path, Path]:
+    """Write DIR/plan.npz and DIR/report.json atomically (temp files, then rename)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    npz, rep = out / "plan.npz", out / "report.json"
+    tmp = out / ".plan.npz.tmp"
+    with open(tmp, "wb") as fh:
+        np.savez(fh, format_version=np.int64(PLAN_FORMAT_VERSION), names=np.array(plan.names, dtype=str),
+                 fps=np.float64(plan.fps), positions=plan.positions, velocities=plan.velocities,
+                 orientations=plan.orientations, annotations=plan.annotations)
+    os.replace(tmp, npz)
+    existing = {}
+    if rep.exists():
+        try:
+            existing = json.loads(rep.read_text())
+        except (OSError, json.JSONDecodeError):
+            existing = {}
+    existing.update(plan.report)
+    tmp = out / ".report.json.tmp"
+    tmp.write_text(json.dumps(existing, indent=2, default=_json_default))
+    os.replace(tmp, rep)
+    return npz, rep
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)

@@ -1,0 +1,270 @@
+"""Stylistic bidirectional RRT over database segments (§4).
+
+Two trees grow, one forward in time from the source, one backward from the
+destination.  Every branch is a top-level representative segment of the database,
+rigidly placed so that it connects to its parent branch through the connection
+table (Eq. 1).  Planning happens in spacetime: a node has a position and a frame,
+seed points are drawn in domain x frames, and the distance between them weighs a
+frame by the database's typical speed, so a chain that reaches the destination
+also reaches it at the right time (retiming then only has to absorb a little).
+
+Node conventions (both trees): ``pos`` is the free end of the node's branch (the end
+of a forward branch, the start of a backward branch), ``frame`` the frame of that end,
+``rep`` the branch's representative (-1 at a root) and (R, t) its placement.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .library import SegmentLibrary
+from .problem import PortionProblem
+
+REACHED, BEST_EFFORT, FAILED = "reached", "best_effort", "failed"
+
+
+def yaw(theta) -> np.ndarray:
+    """Rotation(s) about +Y: a float gives (3, 3), an array (n,) gives (n, 3, 3)."""
+    th = np.asarray(theta, float)
+    c, s = np.cos(th), np.sin(th)
+    out = np.zeros(th.shape + (3, 3))
+    out[..., 0, 0], out[..., 0, 2], out[..., 1, 1], out[..., 2, 0], out[..., 2, 2] = c, s, 1.0, -s, c
+    return out
+
+
+class _Tree:
+    """Growable arrays of nodes."""
+
+    def __init__(self, pos, frame, window, cap=256):
+        self.win = np.zeros((cap, window, 3))
+        self.pos = np.zeros((cap, 3))
+        self.frame = np.zeros(cap)
+        self.rep = np.full(cap, -1, np.int64)
+        self.R = np.zeros((cap, 3, 3))
+        self.t = np.zeros((cap, 3))
+        self.parent = np.full(cap, -1, np.int64)
+        self.n = 0
+        self.add(pos, frame, -1, np.eye(3), np.asarray(pos, float), -1, np.repeat(np.asarray(pos, float)[None],
+                                                                                 window, 0))
+
+    def add(self, pos, frame, rep, R, t, parent, win) -> int:
+        if self.n == len(self.frame):
+            for name in ("win", "pos", "frame", "rep", "R", "t", "parent"):
+                a = getattr(self, name)
+                setattr(self, name, np.concatenate([a, np.zeros_like(a) if name != "rep" and name != "parent"
+                                                    else np.full_like(a, -1)]))
+        i = self.n
+        self.pos[i], self.frame[i], self.rep[i], self.R[i], self.t[i], self.parent[i] = pos, frame, rep, R, t, parent
+        self.win[i] = win
+        self.n += 1
+        return i
+
+    def chain(self, i: int) -> list[int]:
+        out = []
+        while i > 0:
+            out.append(i)
+            i = int(self.parent[i])
+        return out[::-1]  # root's child first
+
+
+@dataclass
+class RRTResult:
+    """Outcome of one portion: the chain of placed representatives, start to goal.
+
+    placements: list of (rep, R (3, 3), t (3,)) in time order; status; branches grown;
+    connection_cost (the best cost between the trees, metres-equivalent); seconds.
+    """
+
+    placements: list[tuple[int, np.ndarray, np.ndarray]]
+    status: str
+    branches: int
+    connection_cost: float
+    seconds: float
+    notes: list[str] = field(default_factory=list)
+
+
+class StylisticRRT:
+    """The planner of §4.  ``plan(problem)`` returns an RRTResult; deterministic for a seed."""
+
+    def __init__(self, library: SegmentLibrary, *, goal_bias: float = 0.15, root_yaws: int = 8,
+                 candidates_tried: int = 4, time_weight: float = 0.5,
+                 connect_steps: int = 3):
+        self.lib = library
+        self.goal_bias = goal_bias
+        self.root_yaws = root_yaws
+        self.candidates_tried = candidates_tried
+        self.time_weight = time_weight
+        self.connect_steps = connect_steps
+        self.metres_per_frame = library.speed / library.fps
+        self._last = np.stack([sh[-1] for sh in library.shapes])
+
+    # -- placement helpers -------------------------------------------------------------------
+    def _world(self, rep: int, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return self.lib.shapes[rep] @ R.T + t
+
+    def _forward_candidates(self, tree: _Tree, i: int, rng):
+        """Placements of every segment that can follow node i: reps, R, t, end positions, end frames."""
+        lib, w = self.lib, self.lib.window
+        if tree.rep[i] < 0:
+            reps = np.repeat(np.arange(lib.k), self.root_yaws)
+            th = rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.tile(np.arange(self.root_yaws), lib.k) / self.root_yaws
+            R = yaw(th)
+            t = np.repeat(tree.pos[i][None], len(reps), 0)
+            ends = np.matmul(R, self._last[reps][:, :, None])[:, :, 0] + t
+            frames = tree.frame[i] + lib.lengths[reps] - 1
+            return reps, R, t, ends, frames
+        k = tree.rep[i]
+        reps = np.flatnonzero(np.isfinite(lib.cost[k]))
+        Ri, ti = tree.R[i], tree.t[i]
+        R = np.matmul(Ri, lib.rot[k, reps])
+        t = lib.trans[k, reps] @ Ri.T + ti
+        ends = lib.end_pos[k, reps] @ Ri.T + ti
+        frames = tree.frame[i] + lib.lengths[reps] - w
+        return reps, R, t, ends, frames
+
+    def _backward_candidates(self, tree: _Tree, i: int, rng):
+        """Placements of every segment that can precede node i (it ends where i's branch starts)."""
+        lib, w = self.lib, self.lib.window
+        if tree.rep[i] < 0:
+            reps = np.repeat(np.arange(lib.k), self.root_yaws)
+            th = rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.tile(np.arange(self.root_yaws), lib.k) / self.root_yaws
+            R = yaw(th)
+            t = tree.pos[i][None] - np.matmul(R, self._last[reps][:, :, None])[:, :, 0]
+            frames = tree.frame[i] - (lib.lengths[reps] - 1)
+            return reps, R, t, t.copy(), frames
+        k = tree.rep[i]
+        reps = np.flatnonzero(np.isfinite(lib.cost[:, k]))
+        Rk, tk = tree.R[i], tree.t[i]
+        Rjk = lib.rot[reps, k]
+        R = np.matmul(Rk, Rjk.transpose(0, 2, 1))  # R_j = R_k R_jk^T
+        t = tk[None] - np.matmul(R, lib.trans[reps, k][:, :, None])[:, :, 0]
+        frames = tree.frame[i] - (lib.lengths[reps] - w)
+        return reps, R, t, t.copy(), frames
+
+    # -- connection between the trees --------------------------------------------------------
+    def _join_costs(self, fwd: _Tree, bwd: _Tree, fi: np.ndarray, bi: np.ndarray, prob: PortionProblem):
+        """Cost of joining forward nodes fi with backward nodes bi (equal-length index arrays).
+
+        Two branches join by overlapping the forward branch's tail window with the backward
+        branch's head window.  Their difference D (w, 3) splits into a mean offset (a gap the
+        assembly spreads over all connections) and a residual (a change of shape, direction
+        or speed that no shift removes):  cost = rms(D - mean D) + |mean D| + time term, the
+        time term charging ``time_weight`` metres for a duration mismatch of the whole portion.
+        A root joins by its point alone (start -> first segment, last segment -> goal).
+        """
+        w = self.lib.window
+        tw = self.time_weight / prob.frames
+        rf, rb = fwd.rep[fi], bwd.rep[bi]
+        cost = np.full(len(fi), np.inf)
+        m = (rf >= 0) & (rb >= 0)
+        if m.any():
+            d = fwd.win[fi[m]] - bwd.win[bi[m]]
+            mean = d.mean(axis=1)
+            resid = np.sqrt(np.mean(np.sum((d - mean[:, None]) ** 2, axis=2), axis=1))
+            dt = np.abs(bwd.frame[bi[m]] - (fwd.frame[fi[m]] - (w - 1)))
+            cost[m] = resid + np.linalg.norm(mean, axis=1) + tw * dt
+        m = (rf >= 0) & (rb < 0)  # forward branch straight to the goal
+        if m.any():
+            cost[m] = (np.linalg.norm(fwd.pos[fi[m]] - bwd.pos[bi[m]], axis=1)
+                       + tw * np.abs(bwd.frame[bi[m]] - fwd.frame[fi[m]]))
+        m = (rf < 0) & (rb >= 0)  # the start straight into a backward branch
+        if m.any():
+            cost[m] = (np.linalg.norm(fwd.pos[fi[m]] - bwd.pos[bi[m]], axis=1)
+                       + tw * np.abs(bwd.frame[bi[m]] - fwd.frame[fi[m]]))
+        return cost
+
+    # -- the planner ---------------------------------------------------------------------------
+    def plan(self, prob: PortionProblem) -> RRTResult:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(prob.seed)
+        lib, ws = self.lib, prob.workspace
+        fwd = _Tree(prob.start, prob.start_frame, lib.window)
+        bwd = _Tree(prob.goal, prob.goal_frame, lib.window)
+        slack = max(10, 0.25 * prob.frames)  # frames a chain may over- or undershoot before retiming
+        lo = ws.lower + ws.clearance
+        hi = ws.upper - ws.clearance
+        lo = np.array([lo[0], ws.lower[1] + ws.ground_clearance, lo[2]])
+        best = (np.inf, 0, 0)  # cost, forward node, backward node
+        mpf = self.metres_per_frame
+        branches = 0
+
+        def consider(tree_new, idx, other, forward):
+            nonlocal best
+            others = np.arange(other.n)
+            if forward:
+                c = self._join_costs(tree_new, other, np.full(other.n, idx), others, prob)
+            else:
+                c = self._join_costs(other, tree_new, others, np.full(other.n, idx), prob)
+            j = int(np.argmin(c))
+            if c[j] < best[0]:
+                best = (float(c[j]), idx, j) if forward else (float(c[j]), j, idx)
+
+        consider(fwd, 0, bwd, True)  # a start already at the goal
+
+        def extend(tree, other, forward, seed, seed_frame):
+            """Grow ``tree`` by one branch toward (seed, seed_frame); returns the new node or -1."""
+            d = (np.sum((tree.pos[:tree.n] - seed) ** 2, axis=1)
+                 + (mpf * (tree.frame[:tree.n] - seed_frame)) ** 2)
+            node = int(np.argmin(d))
+            reps, R, t, ends, frames = (self._forward_candidates if forward else self._backward_candidates)(
+                tree, node, rng)
+            if len(reps) == 0:
+                return -1
+            ok_time = frames <= prob.goal_frame + slack if forward else frames >= prob.start_frame - slack
+            dd = np.sum((ends - seed) ** 2, axis=1) + (mpf * (frames - seed_frame)) ** 2
+            dd[~ok_time] = np.inf
+            for c in np.argsort(dd)[: self.candidates_tried]:
+                if not np.isfinite(dd[c]):
+                    break
+                if d[node] <= dd[c] and len(d) > 1 and tree.rep[node] >= 0:
+                    break  # no progress toward the seed
+                pts = self._world(reps[c], R[c], t[c])
+                if prob.workspace.valid_polyline(pts):
+                    win = pts[-lib.window:] if forward else pts[:lib.window]
+                    idx = tree.add(ends[c], frames[c], reps[c], R[c], t[c], node, win)
+                    consider(tree, idx, other, forward)
+                    return idx
+            return -1
+
+        iteration = 0
+        while True:
+            if best[0] <= prob.threshold or branches >= prob.max_branches or \
+                    time.perf_counter() - t0 > prob.time_limit:
+                break
+            iteration += 1
+            forward = iteration % 2 == 1
+            tree, other = (fwd, bwd) if forward else (bwd, fwd)
+            if rng.uniform() < self.goal_bias:
+                j = int(rng.integers(other.n))
+                seed, seed_frame = other.pos[j], other.frame[j]
+            else:
+                seed = rng.uniform(lo, hi)
+                seed_frame = rng.uniform(prob.start_frame, prob.goal_frame)
+            idx = extend(tree, other, forward, seed, seed_frame)
+            if idx < 0:
+                continue
+            branches += 1
+            # connect heuristic (after RRT-Connect): the other tree greedily grows toward the new node
+            target, target_frame = tree.pos[idx].copy(), tree.frame[idx]
+            for _ in range(self.connect_steps):
+                if best[0] <= prob.threshold:
+                    break
+                j = extend(other, tree, not forward, target, target_frame)
+                if j < 0:
+                    break
+                branches += 1
+        seconds = time.perf_counter() - t0
+        cost, fi, bi = best
+        if not np.isfinite(cost):
+            # best effort: the forward chain that came nearest the goal
+            near = int(np.argmin(np.linalg.norm(fwd.pos[:fwd.n] - prob.goal, axis=1)))
+            chain = [(int(fwd.rep[i]), fwd.R[i].copy(), fwd.t[i].copy()) for i in fwd.chain(near)]
+            return RRTResult(chain, FAILED, branches, float("inf"), seconds)
+        placements = [(int(fwd.rep[i]), fwd.R[i].copy(), fwd.t[i].copy()) for i in fwd.chain(fi)]
+        placements += [(int(bwd.rep[i]), bwd.R[i].copy(), bwd.t[i].copy()) for i in bwd.chain(bi)[::-1]]
+        status = REACHED if cost <= prob.threshold else BEST_EFFORT
+        return RRTResult(placements, status, branches, cost, seconds)

@@ -1,0 +1,229 @@
+"""Planning (§4): constraints, obstacles, partial trajectories, determinism, the plan file."""
+
+import json
+
+import numpy as np
+import pytest
+
+from featherfall.geometry import signed_distance
+from featherfall.planning import plan_scene, write_plan
+from featherfall.planning.report import constraint_tolerance
+from featherfall.scene import load_scene, parse_scene
+
+from conftest import ROOT, run_cli
+
+SCENES = ROOT / "scenes"
+
+
+def dense(path, k=8):
+    s = (np.arange(k) / k)[None, :, None]
+    return np.concatenate([(path[:-1, None] + s * (path[1:] - path[:-1])[:, None]).reshape(-1, 3), path[-1:]])
+
+
+@pytest.fixture(scope="module")
+def maze_plan():
+    scene = load_scene(SCENES / "maze.toml")
+    return scene, plan_scene(scene)
+
+
+def test_maze_path_meets_constraints_and_avoids_obstacles(maze_plan):
+    scene, plan = maze_plan
+    rep = plan.report
+    assert rep["status"] == "reached", rep["rrt"]
+    tol = constraint_tolerance(scene)
+    for c in rep["constraints"]:
+        assert c["satisfied"], c
+        if c["radius"] == 0:
+            assert c["error"] <= tol
+    p = plan.positions[:, 0]
+    d = signed_distance(scene.obstacles, dense(p))
+    assert d.min() > 0, "the path enters an obstacle between frames"
+    assert d.min() >= scene.objects[0].clearance - 1e-9
+    lo, hi = scene.domain
+    assert np.all(dense(p) >= lo - 1e-9) and np.all(dense(p) <= hi + 1e-9)
+
+
+def test_plan_file_layout(tmp_path, maze_plan):
+    scene, plan = maze_plan
+    npz, rep = write_plan(plan, tmp_path)
+    with np.load(npz, allow_pickle=False) as z:
+        assert z["names"].tolist() == ["f1"]
+        assert float(z["fps"]) == scene.fps
+        f, n = scene.frames, 1
+        assert z["positions"].shape == (f, n, 3) and z["positions"].dtype == np.float64
+        assert z["velocities"].shape == (f, n, 3)
+        q = z["orientations"]
+        assert q.shape == (f, n, 4)
+        np.testing.assert_allclose(q, np.broadcast_to([1.0, 0, 0, 0], q.shape))
+        assert z["annotations"].shape == (f, n) and z["annotations"].dtype == np.int8
+        np.testing.assert_allclose(z["velocities"], np.gradient(z["positions"], axis=0) * scene.fps)
+    r = json.loads(rep.read_text())
+    for key in ("constraints", "min_clearance_m", "max_velocity_jump", "timings", "rrt", "style"):
+        assert key in r
+    for c in r["constraints"]:
+        assert set(c) >= {"object", "frame", "kind", "target", "achieved", "error", "radius", "satisfied"}
+    for q in r["rrt"]:
+        assert set(q) >= {"object", "portion", "status", "branches", "connection_cost", "seconds"}
+        assert q["status"] in ("reached", "best_effort", "failed")
+
+
+def test_style_closer_to_database_than_straight_line(maze_plan):
+    st = maze_plan[1].report["style"]
+    assert st["planned"]["curvature_ks"] < st["straight_line_baseline"]["curvature_ks"]
+
+
+def test_two_intermediate_constraints():
+    scene = load_scene(SCENES / "two_constraints.toml")
+    plan = plan_scene(scene)
+    tol = constraint_tolerance(scene)
+    for c in plan.report["constraints"]:
+        assert c["satisfied"], c
+        if c["radius"] == 0 and c["kind"] == "position":
+            assert c["error"] <= tol
+    # position and velocity continuous at the joins: no frame-to-frame velocity jump larger than
+    # the largest one inside the database-like motion (bounded acceleration, 2 g here)
+    assert plan.report["max_velocity_jump"] <= 2 * 9.81 / scene.fps
+
+
+def test_helix_partial_trajectory_followed():
+    scene = load_scene(SCENES / "helix.toml")
+    plan = plan_scene(scene)
+    paths = [c for c in scene.constraints if c.kind == "path"]
+    assert paths
+    for c in paths:
+        f0, f1 = c.frames
+        got = plan.positions[f0:f1 + 1, scene.object_names.index(c.object)]
+        assert np.max(np.linalg.norm(got - c.target, axis=1)) <= c.radius + 1e-9
+    assert all(c["satisfied"] for c in plan.report["constraints"])
+
+
+VELOCITY_SCENE = """
+[scene]
+name = "velocity"
+frames = 120
+domain = [[0, 0, 0], [4, 4, 4]]
+seed = 5
+[[object]]
+name = "a"
+model = "feather"
+mass = 0.003
+size = 0.2
+start = { frame = 0, position = [1.0, 3.5, 1.0] }
+[[object]]
+name = "b"
+model = "feather"
+mass = 0.003
+size = 0.2
+start = { frame = 0, position = [3.0, 3.5, 3.0] }
+[[constraint]]
+object = "a"
+frame = 119
+position = [2.0, 1.5, 2.0]
+[[constraint]]
+object = "a"
+frame = 60
+velocity = [0.3, -0.5, 0.0]
+radius = 0.0
+[[constraint]]
+object = "b"
+frame = 119
+position = [2.5, 1.0, 3.0]
+radius = 0.2
+"""
+
+
+def test_velocity_constraint_and_determinism_across_workers():
+    scene = parse_scene(VELOCITY_SCENE)
+    one = plan_scene(scene, workers=1)
+    two = plan_scene(scene, workers=2)
+    np.testing.assert_array_equal(one.positions, two.positions)
+    tol = constraint_tolerance(scene)
+    for c in one.report["constraints"]:
+        assert c["satisfied"], c
+    v = [c for c in one.report["constraints"] if c["kind"] == "velocity"][0]
+    assert v["error"] <= tol * scene.fps
+
+
+WALLED = """
+[scene]
+name = "walled"
+frames = 90
+domain = [[0, 0, 0], [4, 4, 4]]
+seed = 1
+[[object]]
+name = "f1"
+model = "feather"
+mass = 0.003
+size = 0.2
+start = { frame = 0, position = [0.5, 3.5, 0.5] }
+[[constraint]]
+object = "f1"
+frame = 89
+position = [3.0, 0.05, 3.0]
+[[obstacle]]
+type = "box"
+min = [2.5, 0.0, 2.5]
+max = [2.6, 1.0, 3.5]
+[[obstacle]]
+type = "box"
+min = [3.4, 0.0, 2.5]
+max = [3.5, 1.0, 3.5]
+[[obstacle]]
+type = "box"
+min = [2.6, 0.0, 2.5]
+max = [3.4, 1.0, 2.6]
+[[obstacle]]
+type = "box"
+min = [2.6, 0.0, 3.4]
+max = [3.4, 1.0, 3.5]
+[[obstacle]]
+type = "box"
+min = [2.5, 1.0, 2.5]
+max = [3.5, 1.1, 3.5]
+"""
+
+
+def test_walled_in_target_fails_loudly_with_best_effort(tmp_path):
+    scene_file = tmp_path / "walled.toml"
+    scene_file.write_text(WALLED)
+    out = tmp_path / "out"
+    r = run_cli("plan", scene_file, "--out", out, "--time-limit", "0.5", "--no-picture")
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "walled.toml" in lines[0] and "f1" in lines[0]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["status"] == "failed"
+    assert (out / "plan.npz").exists()
+
+
+def test_plan_cli_bad_scene(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[scene]\nname = 'x'\nframes = 10\ndomain = [[0,0,0],[1,1,1]]\n[[object]]\nname='a'\n"
+                   "model='feather'\nmass=0.001\nsize=0.1\nstart={frame=0, position=[0.5,0.5,0.5]}\n"
+                   "[[constraint]]\nobject='zz'\nframe=5\nposition=[0.5,0.5,0.5]\n")
+    r = run_cli("plan", bad, "--out", tmp_path / "o")
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "bad.toml" in lines[0] and "constraint[0].object" in lines[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_maze_success_rate_over_50_seeds():
+    """>= 95 % of 50 scene seeds give a collision-free path meeting every constraint, with the
+    planner's own termination condition as the time bound (2 s per RRT attempt)."""
+    from featherfall.database.store import MotionDatabase
+    from featherfall.planning.library import SegmentLibrary
+    from featherfall.planning.plan import database_for, plan_object
+    from featherfall.planning.report import measure_constraints
+
+    scene = load_scene(SCENES / "maze.toml")
+    lib = SegmentLibrary.from_database(MotionDatabase.load(database_for(scene, None)))
+    ok = 0
+    for seed in range(50):
+        scene.seed = seed
+        op = plan_object(scene, 0, lib, time_limit=2.0)
+        p = op.positions[:, None]
+        cons = measure_constraints(scene, [op.name], p, np.gradient(p, axis=0) * scene.fps)
+        clear = signed_distance(scene.obstacles, dense(op.positions)).min() > 0
+        ok += op.portions[0]["status"] != "failed" and clear and all(c["satisfied"] for c in cons)
+    assert ok >= 48, ok
