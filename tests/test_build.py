@@ -28,7 +28,9 @@ def arrays_of(path):
         return {k: z[k] for k in z.files if k != "featherfall_motion_database"}
 
 
-def assert_same_database(a, b):
+def assert_same_database(a, b, exact_stats=True):
+    """Same arrays, bit for bit, and the same header but for timings (and, across different
+    thread counts, the last digits of the diagnostic air-speed maximum)."""
     da, db = arrays_of(a), arrays_of(b)
     assert sorted(da) == sorted(db)
     for k in da:
@@ -39,6 +41,9 @@ def assert_same_database(a, b):
             m.pop(k)
         for d in m["simulation_details"]:
             d.pop("seconds")
+    if not exact_stats:
+        for da_, db_ in zip(ma["simulation_details"], mb["simulation_details"]):
+            assert da_["stats"].pop("max_air_speed") == pytest.approx(db_["stats"].pop("max_air_speed"), rel=1e-9)
     assert ma == mb
 
 
@@ -89,7 +94,7 @@ def test_yaw_matrix_matches_canonicalize():
 def test_dask_build_equals_in_process_build(tmp_path, tiny_db):
     out = tmp_path / "dask.npz"
     build_database(make_config("tiny"), out, workers=1)
-    assert_same_database(out, tiny_db)
+    assert_same_database(out, tiny_db, exact_stats=False)
 
 
 def _kill_config(tmp_path):
@@ -207,3 +212,14 @@ def test_connection_table_stored_for_top_level_representatives(tiny_db):
             np.testing.assert_allclose(db.array("connect/rotation")[i, j], r, atol=1e-6)
         else:
             assert np.isinf(cost[i, j])
+
+
+def test_build_on_a_running_scheduler(tmp_path, tiny_db):
+    """--scheduler: the simulations run on an existing Dask cluster (here a local one started by
+    the test, reached only through its address) and give the same database."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        out = tmp_path / "remote.npz"
+        build_database(make_config("tiny"), out, scheduler=cluster.scheduler_address)
+    assert_same_database(out, tiny_db, exact_stats=False)
