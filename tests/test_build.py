@@ -99,7 +99,7 @@ def test_dask_build_equals_in_process_build(tmp_path, tiny_db):
 
 def _kill_config(tmp_path):
     cfg = tmp_path / "slow.toml"
-    cfg.write_text("res = 16\nframes = 150\nsimulations = 4\nseed = 7\n")
+    cfg.write_text("res = 16\nframes = 100\nsimulations = 3\nseed = 7\n")
     return cfg
 
 
@@ -119,7 +119,7 @@ def test_killed_build_resumes_to_the_same_file(tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     done = list(partial.glob("sim_*.npz"))
-    assert 1 <= len(done) < 4, "the kill should land between simulations"
+    assert 1 <= len(done) < 3, "the kill should land between simulations"
     assert not out.exists()
     r = run_cli("build-db", "--preset", "tiny", "--config", cfg, "--out", out, "--workers", "0", "--quiet")
     assert r.returncode == 0, r.stderr
