@@ -61,7 +61,7 @@ def maze_case(lib, repeats: int, connect_steps: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--db", default=None)
     args = ap.parse_args()
     meta = {"nproc": os.cpu_count()}
