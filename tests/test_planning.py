@@ -227,3 +227,45 @@ def test_maze_success_rate_over_50_seeds():
         clear = signed_distance(scene.obstacles, dense(op.positions)).min() > 0
         ok += op.portions[0]["status"] != "failed" and clear and all(c["satisfied"] for c in cons)
     assert ok >= 48, ok
+
+
+TAIL = """
+[scene]
+name = "tail"
+frames = 200
+domain = [[0, 0, 0], [4, 4, 4]]
+seed = 2
+[[object]]
+name = "a"
+model = "feather"
+mass = 0.003
+size = 0.2
+start = { frame = 0, position = [1.0, 3.5, 1.0] }
+[[object]]
+name = "b"
+model = "feather"
+mass = 0.003
+size = 0.2
+start = { frame = 0, position = [3.0, 3.5, 3.0] }
+[[constraint]]
+object = "a"
+frame = 60
+position = [2.0, 3.0, 2.0]
+[[constraint]]
+object = "b"
+frame = 120
+position = [2.5, 0.05, 2.5]
+"""
+
+
+def test_after_the_last_constraint_objects_move_on_or_rest_on_the_ground():
+    scene = parse_scene(TAIL)
+    plan = plan_scene(scene)
+    a, b = plan.positions[:, 0], plan.positions[:, 1]
+    # a is in mid-air at its last constraint: it keeps moving through database segments
+    steps = np.linalg.norm(np.diff(a[60:], axis=0), axis=1)
+    assert np.all(steps > 1e-4)
+    # b lands at frame 120 and stays there
+    np.testing.assert_allclose(b[120:], np.broadcast_to(b[120], b[120:].shape))
+    assert plan.report["min_clearance_margin_m"] >= 0
+    assert all(c["satisfied"] for c in plan.report["constraints"])

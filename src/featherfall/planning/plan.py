@@ -125,61 +125,70 @@ def _plan_portion(lib: SegmentLibrary, rrt: StylisticRRT, prob: PortionProblem, 
 
 def _free_tail(lib: SegmentLibrary, ws: Workspace, start: np.ndarray, velocity: np.ndarray, frames: int,
                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Unconstrained motion after the last constraint: database segments chained at random
-    (valid ones only); an object that reaches the ground rests there."""
+    """Unconstrained motion after the last constraint: ``frames`` more points.
+
+    Database segments are chained at random through the connection table (collision-free
+    ones only, the first turned about the vertical to leave in the direction of the incoming
+    ``velocity``); when no connectible segment fits, any segment at any heading may start
+    afresh; an object that reaches the ground rests there; one with nowhere at all to go
+    hovers in place.
+    """
     ground = ws.lower[1] + ws.ground_clearance
     if frames <= 0:
         return np.zeros((0, 3)), np.zeros(0, np.int8)
     if start[1] <= ground + 1e-3:
         return np.repeat(start[None], frames, 0), np.zeros(frames, np.int8)
-    pts = [start[None]]
-    anns = [np.zeros(1, np.int8)]
-    total = 1
-    prev = None
-    R = np.eye(3)
-    t = start.copy()
-    while total < frames + 1:
+    pts, anns = [], []
+    last = np.asarray(start, float)
+    total = 0
+    prev, R, t = None, np.eye(3), last.copy()
+    heading = np.arctan2(-velocity[2], velocity[0]) if np.hypot(velocity[0], velocity[2]) > 1e-6 else None
+    restarted = False
+    while total < frames:
         cands = np.arange(lib.k) if prev is None else np.flatnonzero(np.isfinite(lib.cost[prev]))
         rng.shuffle(cands)
         placed = False
-        for j in cands[:20]:
+        for j in cands:
+            shape = lib.shapes[j]
             if prev is None:
-                th = rng.uniform(0, 2 * np.pi)
+                d0 = shape[min(2, len(shape) - 1)] - shape[0]
+                own = np.arctan2(-d0[2], d0[0])
+                th = (heading - own) if heading is not None else rng.uniform(0, 2 * np.pi)
                 Rj = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
-                tj = pts[-1][-1] - Rj @ lib.shapes[j][0]
+                tj = last - Rj @ shape[0]
+                skip = 1
             else:
                 Rj = R @ lib.rot[prev, j]
                 tj = R @ lib.trans[prev, j] + t
-            w = lib.shapes[j] @ Rj.T + tj
+                skip = lib.window
+            w = shape @ Rj.T + tj
+            off = w[skip - 1] - last  # continue exactly from the last point
+            w, tj = w - off, tj - off
             below = np.flatnonzero(w[:, 1] < ground)
-            stop = below[0] if len(below) else len(w)
-            cut = w[:stop] if stop > 0 else w[:1]
-            probe = ws.clearance_of(cut)
-            if np.all(probe >= -1e-9) or (len(below) and np.all(probe[:stop] >= -1e-9)):
-                skip = 1 if prev is None else lib.window
-                new = cut[skip:] if len(cut) > skip else cut[-1:]
-                if prev is not None:
-                    new = new - (w[lib.window - 1] - pts[-1][-1])  # keep the join continuous
-                pts.append(new)
-                anns.append(np.asarray(lib.annotations[j][skip:skip + len(new)], np.int8))
-                total += len(new)
-                prev, R, t = j, Rj, tj
-                placed = True
-                if len(below):
-                    landed = pts[-1][-1].copy()
-                    landed[1] = max(landed[1], ground)
-                    pts.append(np.repeat(landed[None], max(0, frames + 1 - total), 0))
-                    anns.append(np.zeros(max(0, frames + 1 - total), np.int8))
-                    total = frames + 1
-                break
-        if not placed:  # nowhere to go: hover in place
-            pts.append(np.repeat(pts[-1][-1:], frames + 1 - total, 0))
-            anns.append(np.zeros(frames + 1 - total, np.int8))
-            total = frames + 1
-    p = np.concatenate(pts)[1:frames + 1]
-    a = np.concatenate(anns)
-    a = np.pad(a, (0, max(0, len(p) + 1 - len(a))))[1:frames + 1]
-    return p, a
+            cut = w[:below[0]] if len(below) else w
+            if len(cut) <= skip or not ws.valid_polyline(np.concatenate([last[None], cut[skip:]])):
+                continue
+            new = cut[skip:]
+            pts.append(new)
+            anns.append(np.asarray(lib.annotations[j][skip:skip + len(new)], np.int8))
+            total += len(new)
+            last = new[-1].copy()
+            prev, R, t = j, Rj, tj
+            placed, restarted = True, False
+            if len(below):  # landed: rest on the ground
+                rest = max(0, frames - total)
+                pts.append(np.repeat(np.array([last[0], max(last[1], ground), last[2]])[None], rest, 0))
+                anns.append(np.zeros(rest, np.int8))
+                total = frames
+            break
+        if not placed and not restarted:  # no connectible segment fits: start afresh, any heading
+            prev, heading, restarted = None, None, True
+            continue
+        if not placed:  # nowhere to go at all: hover in place
+            pts.append(np.repeat(last[None], frames - total, 0))
+            anns.append(np.zeros(frames - total, np.int8))
+            total = frames
+    return np.concatenate(pts)[:frames], np.concatenate(anns)[:frames]
 
 
 def plan_object(scene: Scene, index: int, lib: SegmentLibrary, *, time_limit: float = 5.0,
