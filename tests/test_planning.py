@@ -15,6 +15,14 @@ from conftest import ROOT, run_cli
 SCENES = ROOT / "scenes"
 
 
+def feather_scene(name, frames, starts, constraints="", obstacles="", seed=1):
+    """TOML text of a feather scene in the 4 m cube: ``starts`` maps object name -> start position."""
+    objs = "".join(f"[[object]]\nname = '{n}'\nmodel = 'feather'\nmass = 0.003\nsize = 0.2\n"
+                   f"start = {{ frame = 0, position = {list(p)} }}\n" for n, p in starts.items())
+    return (f"[scene]\nname = '{name}'\nframes = {frames}\ndomain = [[0, 0, 0], [4, 4, 4]]\nseed = {seed}\n"
+            + objs + constraints + obstacles)
+
+
 def dense(path, k=8):
     s = (np.arange(k) / k)[None, :, None]
     return np.concatenate([(path[:-1, None] + s * (path[1:] - path[:-1])[:, None]).reshape(-1, 3), path[-1:]])
@@ -97,39 +105,11 @@ def test_helix_partial_trajectory_followed():
     assert all(c["satisfied"] for c in plan.report["constraints"])
 
 
-VELOCITY_SCENE = """
-[scene]
-name = "velocity"
-frames = 120
-domain = [[0, 0, 0], [4, 4, 4]]
-seed = 5
-[[object]]
-name = "a"
-model = "feather"
-mass = 0.003
-size = 0.2
-start = { frame = 0, position = [1.0, 3.5, 1.0] }
-[[object]]
-name = "b"
-model = "feather"
-mass = 0.003
-size = 0.2
-start = { frame = 0, position = [3.0, 3.5, 3.0] }
-[[constraint]]
-object = "a"
-frame = 119
-position = [2.0, 1.5, 2.0]
-[[constraint]]
-object = "a"
-frame = 60
-velocity = [0.3, -0.5, 0.0]
-radius = 0.0
-[[constraint]]
-object = "b"
-frame = 119
-position = [2.5, 1.0, 3.0]
-radius = 0.2
-"""
+VELOCITY_SCENE = feather_scene(
+    "velocity", 120, {"a": (1.0, 3.5, 1.0), "b": (3.0, 3.5, 3.0)},
+    "[[constraint]]\nobject = 'a'\nframe = 119\nposition = [2.0, 1.5, 2.0]\n"
+    "[[constraint]]\nobject = 'a'\nframe = 60\nvelocity = [0.3, -0.5, 0.0]\nradius = 0.0\n"
+    "[[constraint]]\nobject = 'b'\nframe = 119\nposition = [2.5, 1.0, 3.0]\nradius = 0.2\n", seed=5)
 
 
 def test_velocity_constraint_and_determinism_across_workers():
@@ -144,43 +124,12 @@ def test_velocity_constraint_and_determinism_across_workers():
     assert v["error"] <= tol * scene.fps
 
 
-WALLED = """
-[scene]
-name = "walled"
-frames = 90
-domain = [[0, 0, 0], [4, 4, 4]]
-seed = 1
-[[object]]
-name = "f1"
-model = "feather"
-mass = 0.003
-size = 0.2
-start = { frame = 0, position = [0.5, 3.5, 0.5] }
-[[constraint]]
-object = "f1"
-frame = 89
-position = [3.0, 0.05, 3.0]
-[[obstacle]]
-type = "box"
-min = [2.5, 0.0, 2.5]
-max = [2.6, 1.0, 3.5]
-[[obstacle]]
-type = "box"
-min = [3.4, 0.0, 2.5]
-max = [3.5, 1.0, 3.5]
-[[obstacle]]
-type = "box"
-min = [2.6, 0.0, 2.5]
-max = [3.4, 1.0, 2.6]
-[[obstacle]]
-type = "box"
-min = [2.6, 0.0, 3.4]
-max = [3.4, 1.0, 3.5]
-[[obstacle]]
-type = "box"
-min = [2.5, 1.0, 2.5]
-max = [3.5, 1.1, 3.5]
-"""
+WALLED = feather_scene(  # the target sits in a closed box: walls on four sides and a lid
+    "walled", 90, {"f1": (0.5, 3.5, 0.5)},
+    "[[constraint]]\nobject = 'f1'\nframe = 89\nposition = [3.0, 0.05, 3.0]\n",
+    "".join(f"[[obstacle]]\ntype = 'box'\nmin = {lo}\nmax = {hi}\n" for lo, hi in [
+        ([2.5, 0.0, 2.5], [2.6, 1.0, 3.5]), ([3.4, 0.0, 2.5], [3.5, 1.0, 3.5]), ([2.6, 0.0, 2.5], [3.4, 1.0, 2.6]),
+        ([2.6, 0.0, 3.4], [3.4, 1.0, 3.5]), ([2.5, 1.0, 2.5], [3.5, 1.1, 3.5])]))
 
 
 def test_walled_in_target_fails_loudly_with_best_effort(tmp_path):
@@ -229,33 +178,10 @@ def test_maze_success_rate_over_50_seeds():
     assert ok >= 48, ok
 
 
-TAIL = """
-[scene]
-name = "tail"
-frames = 200
-domain = [[0, 0, 0], [4, 4, 4]]
-seed = 2
-[[object]]
-name = "a"
-model = "feather"
-mass = 0.003
-size = 0.2
-start = { frame = 0, position = [1.0, 3.5, 1.0] }
-[[object]]
-name = "b"
-model = "feather"
-mass = 0.003
-size = 0.2
-start = { frame = 0, position = [3.0, 3.5, 3.0] }
-[[constraint]]
-object = "a"
-frame = 60
-position = [2.0, 3.0, 2.0]
-[[constraint]]
-object = "b"
-frame = 120
-position = [2.5, 0.05, 2.5]
-"""
+TAIL = feather_scene(
+    "tail", 200, {"a": (1.0, 3.5, 1.0), "b": (3.0, 3.5, 3.0)},
+    "[[constraint]]\nobject = 'a'\nframe = 60\nposition = [2.0, 3.0, 2.0]\n"
+    "[[constraint]]\nobject = 'b'\nframe = 120\nposition = [2.5, 0.05, 2.5]\n", seed=2)
 
 
 def test_after_the_last_constraint_objects_move_on_or_rest_on_the_ground():

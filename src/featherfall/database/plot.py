@@ -11,6 +11,16 @@ from .store import MotionDatabase
 COLOURS = {0: "#2b6cb0", 1: "#e53e3e"}  # laminar blue, vortex red
 
 
+def y_up_axes(ax, lower, upper) -> None:
+    """Limits and labels of a 3D matplotlib axis that shows world (x, z, y): Y drawn up."""
+    ax.set_xlim(lower[0], upper[0])
+    ax.set_ylim(lower[2], upper[2])
+    ax.set_zlim(lower[1], upper[1])
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_zlabel("y, up (m)")
+
+
 def plot_database(db: MotionDatabase, out: Path, *, max_segments: int = 400, seed: int = 0) -> Path:
     """Write a PNG with a 3D view and a side view (x–y) of up to ``max_segments``
     segments, placed where they were traced, each piece coloured by its annotation."""
@@ -41,12 +51,7 @@ def plot_database(db: MotionDatabase, out: Path, *, max_segments: int = 400, see
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     # world Y is up: draw (x, z, y) so matplotlib's vertical axis is Y
     ax.add_collection3d(Line3DCollection(segs[:, :, [0, 2, 1]], colors=colours, linewidths=0.7, alpha=0.8))
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[2], hi[2])
-    ax.set_zlim(lo[1], hi[1])
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
-    ax.set_zlabel("y, up (m)")
+    y_up_axes(ax, lo, hi)
     ax.set_title("segments where traced")
     ax2 = fig.add_subplot(1, 2, 2)
     ax2.add_collection(LineCollection(segs[:, :, [0, 1]], colors=colours, linewidths=0.7, alpha=0.8))

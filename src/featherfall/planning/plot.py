@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..database.plot import y_up_axes
 from ..geometry import Box, Cylinder
 from ..scene import Scene
 
@@ -84,12 +85,7 @@ def plot_plan(scene: Scene, positions: np.ndarray, annotations: np.ndarray, name
                                         ob.upper[2] - ob.lower[2], color="0.6"))
         else:
             top.add_patch(plt.Circle((ob.base[0], ob.base[2]), ob.radius, color="0.6"))
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[2], hi[2])
-    ax.set_zlim(lo[1], hi[1])
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
-    ax.set_zlabel("y, up (m)")
+    y_up_axes(ax, lo, hi)
     top.set_xlim(lo[0], hi[0])
     top.set_ylim(hi[2], lo[2])
     top.set_aspect("equal")
