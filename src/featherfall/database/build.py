@@ -14,6 +14,7 @@ import json
 import os
 import resource
 import shutil
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,8 +128,14 @@ class _Runner:
             else:
                 cores = os.cpu_count() or 1
                 self.threads = max(1, cores // self.workers)
-                self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                            dashboard_address=None, silence_logs=40)
+                # worker processes inherit an ignored SIGINT: Ctrl-C reaches only this process, which
+                # keeps the finished simulations and shuts the cluster down (no tracebacks from workers)
+                previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+                try:
+                    self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                                dashboard_address=None, silence_logs=40)
+                finally:
+                    signal.signal(signal.SIGINT, previous)
                 self.client = Client(self.cluster)
         return self
 
@@ -341,6 +348,13 @@ def build_database(config: BuildConfig, out: str | Path, *, workers: int = 2, sc
                     break
             used = list(range(n))
             prog.set_total(n)
+    except KeyboardInterrupt:
+        # an interrupted synchronous call leaves Dask's event loop logging spurious errors on shutdown
+        import logging
+
+        for name in ("tornado.application", "distributed", "asyncio"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
+        raise
     finally:
         runner_cm.close()
 
