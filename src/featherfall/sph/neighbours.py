@@ -35,8 +35,8 @@ def _bin(x, lo, cs, dims):
 
 
 @njit(parallel=True, cache=True)
-def _scan(x, cid, order, starts, dims, r2max, offsets, out_i, out_j, fill):
-    n = x.shape[0]
+def _scan(x, nq, cid, order, starts, dims, r2max, offsets, out_i, out_j, fill):
+    n = nq
     nx, ny, nz = dims[0], dims[1], dims[2]
     counts = np.zeros(n, dtype=np.int64)
     for i in prange(n):
@@ -74,7 +74,7 @@ def _scan(x, cid, order, starts, dims, r2max, offsets, out_i, out_j, fill):
     return counts
 
 
-def neighbour_pairs(x, h_support, max_cells_per_particle: int = 8):
+def neighbour_pairs(x, h_support, max_cells_per_particle: int = 8, n_query=None):
     """All pairs ``(i, j)``, ``i < j``, with ``|x_i - x_j| < h_support``, each exactly once.
 
     Parameters
@@ -84,6 +84,8 @@ def neighbour_pairs(x, h_support, max_cells_per_particle: int = 8):
     max_cells_per_particle : cap on the dense cell grid size relative to ``n``;
         for very sparse clouds the cell side grows beyond ``h_support``
         (still correct, only more candidates are tested).
+    n_query : if given, only pairs with ``i < n_query`` are returned (used to
+        skip pairs between wall mirror particles, which are stored last).
 
     Returns
     -------
@@ -96,7 +98,7 @@ def neighbour_pairs(x, h_support, max_cells_per_particle: int = 8):
     if not np.isfinite(r) or r <= 0:
         raise ValueError(f"neighbour_pairs: h_support must be a finite positive length, got {h_support!r}")
     n = x.shape[0]
-    if n < 2:
+    if n < 2 or n_query == 0:
         e = np.empty(0, dtype=np.int64)
         return e, e.copy()
     if not np.all(np.isfinite(x)):
@@ -109,12 +111,15 @@ def neighbour_pairs(x, h_support, max_cells_per_particle: int = 8):
         cs *= 1.25
     dims = (np.floor(ext / cs).astype(np.int64) + 1)
     cid, order, starts = _bin(x, lo, cs, dims)
+    nq = n if n_query is None else int(n_query)
+    if not 0 <= nq <= n:
+        raise ValueError(f"neighbour_pairs: n_query must be in 0..{n}, got {n_query!r}")
     dummy = np.empty(0, dtype=np.int64)
-    counts = _scan(x, cid, order, starts, dims, r * r, dummy, dummy, dummy, False)
-    offsets = np.zeros(n, dtype=np.int64)
+    counts = _scan(x, nq, cid, order, starts, dims, r * r, dummy, dummy, dummy, False)
+    offsets = np.zeros(nq, dtype=np.int64)
     np.cumsum(counts[:-1], out=offsets[1:])
     total = int(counts.sum())
     pi = np.empty(total, dtype=np.int64)
     pj = np.empty(total, dtype=np.int64)
-    _scan(x, cid, order, starts, dims, r * r, offsets, pi, pj, True)
+    _scan(x, nq, cid, order, starts, dims, r * r, offsets, pi, pj, True)
     return pi, pj

@@ -1,0 +1,213 @@
+"""SPH sums of Appendix B: density, Eq. 9 momentum with artificial viscosity,
+Eq. 12 Tait pressure, Eq. 10 XSPH velocity correction.
+
+Which pairs interact: a pair interacts when at least one of its particles is
+gas (``kind == 0``). Object-object pairs never interact: different objects do
+not touch directly (paper section 2), and pairs inside one object are held by
+the rigid projection instead. Every sum loops once over the pair list and
+adds the ``i`` and ``j`` contributions together (serial, atomic-free); forces
+are equal and opposite, so internal forces conserve linear momentum.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .kernels import grad_factor, w_scalar, _check_h
+from .model import SPHParams
+
+
+@njit(cache=True, inline="always")
+def _interacts(ki, kj):
+    return ki == 0 or kj == 0
+
+
+@njit(cache=True)
+def _density(x, m, kind, pi, pj, h):
+    n = x.shape[0]
+    w0 = w_scalar(0.0, h)
+    rho = np.empty(n)
+    for i in range(n):
+        rho[i] = m[i] * w0
+    for k in range(pi.shape[0]):
+        i = pi[k]
+        j = pj[k]
+        if not _interacts(kind[i], kind[j]):
+            continue
+        d0 = x[i, 0] - x[j, 0]
+        d1 = x[i, 1] - x[j, 1]
+        d2 = x[i, 2] - x[j, 2]
+        w = w_scalar(np.sqrt(d0 * d0 + d1 * d1 + d2 * d2), h)
+        rho[i] += m[j] * w
+        rho[j] += m[i] * w
+    return rho
+
+
+@njit(cache=True)
+def _accel(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta):
+    n = x.shape[0]
+    a = np.zeros((n, 3))
+    pr = np.empty(n)  # P / rho^2
+    for i in range(n):
+        pr[i] = p0 * ((rho[i] / rho0) ** gamma - 1.0) / (rho[i] * rho[i])
+    eta2 = 0.01 * h * h
+    for k in range(pi.shape[0]):
+        i = pi[k]
+        j = pj[k]
+        if not _interacts(kind[i], kind[j]):
+            continue
+        d0 = x[i, 0] - x[j, 0]
+        d1 = x[i, 1] - x[j, 1]
+        d2 = x[i, 2] - x[j, 2]
+        r2 = d0 * d0 + d1 * d1 + d2 * d2
+        g = grad_factor(np.sqrt(r2), h)
+        if g == 0.0:
+            continue
+        coef = pr[i] + pr[j]
+        vx = (v[i, 0] - v[j, 0]) * d0 + (v[i, 1] - v[j, 1]) * d1 + (v[i, 2] - v[j, 2]) * d2
+        if vx < 0.0:
+            mu = h * vx / (r2 + eta2)
+            coef += (-alpha * c0 * mu + beta * mu * mu) / (0.5 * (rho[i] + rho[j]))
+        s = coef * g
+        a[i, 0] -= m[j] * s * d0
+        a[i, 1] -= m[j] * s * d1
+        a[i, 2] -= m[j] * s * d2
+        a[j, 0] += m[i] * s * d0
+        a[j, 1] += m[i] * s * d1
+        a[j, 2] += m[i] * s * d2
+    return a
+
+
+@njit(cache=True)
+def _xsph(x, v, m, rho, kind, pi, pj, h, eps):
+    n = x.shape[0]
+    dv = np.zeros((n, 3))
+    for k in range(pi.shape[0]):
+        i = pi[k]
+        j = pj[k]
+        if not _interacts(kind[i], kind[j]):
+            continue
+        d0 = x[i, 0] - x[j, 0]
+        d1 = x[i, 1] - x[j, 1]
+        d2 = x[i, 2] - x[j, 2]
+        w = w_scalar(np.sqrt(d0 * d0 + d1 * d1 + d2 * d2), h)
+        if w == 0.0:
+            continue
+        s = eps * w / (0.5 * (rho[i] + rho[j]))
+        for c in range(3):
+            vji = v[j, c] - v[i, c]
+            dv[i, c] += m[j] * s * vji
+            dv[j, c] -= m[i] * s * vji
+    return dv
+
+
+def _pairs_kind(x, pairs, kind):
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"x must have shape (n, 3), got {x.shape}")
+    n = x.shape[0]
+    try:
+        pi, pj = pairs
+    except (TypeError, ValueError):
+        raise ValueError("pairs must be a tuple (i, j) of index arrays") from None
+    pi = np.ascontiguousarray(pi, dtype=np.int64)
+    pj = np.ascontiguousarray(pj, dtype=np.int64)
+    if pi.shape != pj.shape or pi.ndim != 1:
+        raise ValueError(f"pairs i and j must be 1-D and equally long, got {pi.shape} and {pj.shape}")
+    if pi.size and (min(pi.min(), pj.min()) < 0 or max(pi.max(), pj.max()) >= n):
+        raise ValueError(f"pair indices must lie in 0..{n - 1}")
+    if kind is None:
+        kind = np.zeros(n, dtype=np.int8)
+    kind = np.ascontiguousarray(kind, dtype=np.int8)
+    if kind.shape != (n,):
+        raise ValueError(f"kind must have shape ({n},), got {kind.shape}")
+    return x, pi, pj, kind
+
+
+def _vec_n(name, a, n, cols=None):
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    shape = (n,) if cols is None else (n, cols)
+    if a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+    return a
+
+
+def density(x, m, pairs, h, kind=None):
+    """Summation density ``rho_i = sum_j m_j w_ij`` (Appendix B), self term included.
+
+    Parameters
+    ----------
+    x : (n, 3) m; m : (n,) kg; pairs : (i, j) from :func:`neighbour_pairs` with
+    support ``2 h``; h : m; kind : (n,) int8 or None (all gas). Only interacting
+    pairs (at least one gas particle) contribute.
+
+    Returns
+    -------
+    (n,) float64, kg/m^3.
+    """
+    h = _check_h(h)
+    x, pi, pj, kind = _pairs_kind(x, pairs, kind)
+    m = _vec_n("m", m, x.shape[0])
+    return _density(x, m, kind, pi, pj, h)
+
+
+def pressure(rho, p: SPHParams):
+    """Tait equation of state, Eq. 12: ``P = P0 ((rho/rho0)^gamma - 1)``, Pa;
+    ``P0 = rho0 c0^2 / gamma``. ``rho`` (n,) kg/m^3."""
+    rho = np.asarray(rho, dtype=np.float64)
+    return p.p0 * ((rho / p.rho0) ** p.gamma - 1.0)
+
+
+def accelerations(x, v, m, rho, pairs, p: SPHParams, external=None, kind=None):
+    """Accelerations of Eq. 9 (momentum) plus external terms, m/s^2.
+
+    ``dv_i/dt = -sum_j m_j (P_i/rho_i^2 + P_j/rho_j^2 + Pi_ij) grad_i w_ij
+    + external_i + g [kind_i > 0]`` with ``P`` from Eq. 12 and Monaghan's
+    viscosity ``Pi_ij = (-alpha c0 mu_ij + beta mu_ij^2) / rho_bar_ij`` when
+    ``v_ij . x_ij < 0`` (approaching), else 0;
+    ``mu_ij = h v_ij . x_ij / (|x_ij|^2 + 0.01 h^2)``, ``v_ij = v_i - v_j``,
+    ``x_ij = x_i - x_j`` (the paper's ``v_j - v_i`` convention gives the same
+    product sign rule), ``rho_bar_ij = (rho_i + rho_j)/2``.
+
+    Parameters
+    ----------
+    x (n,3) m; v (n,3) m/s; m (n,) kg; rho (n,) kg/m^3 from :func:`density`;
+    pairs (i, j); p : SPHParams; external : (n,3) m/s^2 or None, added to
+    every particle (the paper's F_i per unit mass: vortex + wind);
+    kind : (n,) int8 or None. ``None`` means all particles are gas, which
+    also means no gravity; pass ``kind`` whenever objects are present.
+    Gravity ``p.gravity`` acts on object particles (kind > 0) only.
+
+    Returns
+    -------
+    (n, 3) float64, m/s^2.
+    """
+    x, pi, pj, kind = _pairs_kind(x, pairs, kind)
+    n = x.shape[0]
+    v = _vec_n("v", v, n, 3)
+    m = _vec_n("m", m, n)
+    rho = _vec_n("rho", rho, n)
+    if n and rho.min() <= 0:
+        raise ValueError("densities rho must be positive")
+    a = _accel(x, v, m, rho, kind, pi, pj, p.h, p.rho0, p.p0, p.gamma, p.c0, p.alpha, p.beta)
+    if external is not None:
+        a += _vec_n("external", external, n, 3)
+    obj = kind > 0
+    if obj.any():
+        a[obj] += np.asarray(p.gravity)
+    return a
+
+
+def xsph_correction(x, v, m, rho, pairs, p: SPHParams, kind=None):
+    """XSPH velocity correction, Eq. 10: ``dv_i = eps sum_j m_j (v_j - v_i) w_ij / rho_bar_ij``.
+
+    Shapes as in :func:`accelerations`; returns (n, 3) m/s. Positions are then
+    advanced with ``v_i + dv_i`` (Eq. 11).
+    """
+    x, pi, pj, kind = _pairs_kind(x, pairs, kind)
+    n = x.shape[0]
+    v = _vec_n("v", v, n, 3)
+    m = _vec_n("m", m, n)
+    rho = _vec_n("rho", rho, n)
+    return _xsph(x, v, m, rho, kind, pi, pj, p.h, p.epsilon_xsph)
