@@ -19,10 +19,8 @@ import json
 import os
 import statistics
 import time
-from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 
 from featherfall.database.store import MotionDatabase
 from featherfall.planning import plan_scene

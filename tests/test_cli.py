@@ -49,8 +49,8 @@ def test_bad_grid_size(existing, res):
 def test_vortex_with_coincident_poles(tmp_path, existing):
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[[vortex]]\np1 = [1, 1, 1]\np2 = [1, 1, 1]\nstrength = 2.0\n")
-    line = one_line_error(run_cli("build-db", "--preset", "tiny", "--config", cfg, "--out", existing),
-                          "bad.toml", "vortex[0].p2", "coincides")
+    one_line_error(run_cli("build-db", "--preset", "tiny", "--config", cfg, "--out", existing),
+                   "bad.toml", "vortex[0].p2", "coincides")
     assert existing.read_bytes() == b"earlier run's file"
 
 

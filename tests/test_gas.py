@@ -408,7 +408,6 @@ def test_confinement_vanishes_for_irrotational_field():
 
 
 def vortex_blob(g, strength=2.0):
-    c = g.cell_centres()
     mid = 0.5 * (np.array(g.lower) + np.array(g.upper))
 
     def fn(p):

@@ -26,7 +26,7 @@ from .assemble import (MAX_SPEED_CHANGE, apply_velocity_constraints, blend, corr
                        smooth_joins, spread_discontinuity)
 from .library import SegmentLibrary
 from .problem import PortionProblem, Workspace
-from .rrt import BEST_EFFORT, FAILED, REACHED, StylisticRRT
+from .rrt import FAILED, StylisticRRT
 
 PLAN_FORMAT_VERSION = 1
 ATTEMPTS = 4

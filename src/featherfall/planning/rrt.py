@@ -15,7 +15,6 @@ of a forward branch, the start of a backward branch), ``frame`` the frame of tha
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
