@@ -195,3 +195,34 @@ def test_after_the_last_constraint_objects_move_on_or_rest_on_the_ground():
     np.testing.assert_allclose(b[120:], np.broadcast_to(b[120], b[120:].shape))
     assert plan.report["min_clearance_margin_m"] >= 0
     assert all(c["satisfied"] for c in plan.report["constraints"])
+
+
+def test_read_plan_checks_the_file_against_the_scene(tmp_path, maze_plan):
+    from featherfall.planning import PlanFileError, read_plan
+
+    scene, plan = maze_plan
+    npz, _ = write_plan(plan, tmp_path)
+    d = read_plan(npz, scene)
+    np.testing.assert_array_equal(d["positions"], plan.positions)
+    other = parse_scene(feather_scene("other", scene.frames, {"g1": (1.0, 3.0, 1.0)}))
+    with pytest.raises(PlanFileError, match="not in the scene"):
+        read_plan(npz, other)
+    shorter = parse_scene(feather_scene("short", 100, {"f1": (0.5, 3.6, 0.5)}))
+    with pytest.raises(PlanFileError, match="300 frames but scene"):
+        read_plan(npz, shorter)
+    junk = tmp_path / "junk.npz"
+    junk.write_text("no")
+    with pytest.raises(PlanFileError, match="junk.npz"):
+        read_plan(junk)
+    np.savez(tmp_path / "partial.npz", names=np.array(["f1"]))
+    with pytest.raises(PlanFileError, match="missing"):
+        read_plan(tmp_path / "partial.npz")
+
+
+def test_group_coherence_reported_for_many_objects():
+    scene = load_scene(SCENES / "letters.toml")
+    plan = plan_scene(scene, workers=2)
+    c = plan.report["coherence"]
+    assert c is not None and c["neighbours"] == 8
+    assert c["mean_abs_divergence"] >= 0 and c["mean_gradient_norm"] > 0
+    assert all(q["satisfied"] for q in plan.report["constraints"])

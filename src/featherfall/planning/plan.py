@@ -338,6 +338,52 @@ def write_plan(plan: Plan, out_dir: str | Path) -> tuple[Path, Path]:
     return npz, rep
 
 
+class PlanFileError(ValueError):
+    """A plan file that cannot be used: not a plan, an unknown version, or not this scene's."""
+
+
+PLAN_KEYS = ("names", "fps", "positions", "velocities", "orientations", "annotations")
+
+
+def read_plan(path: str | Path, scene: Scene | None = None) -> dict[str, np.ndarray]:
+    """Load DIR/plan.npz (or the same layout from a later stage) and check it against ``scene``:
+    the same object names in the same order, the same frame count and fps.  Raises
+    PlanFileError with one line naming the file and the problem."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise PlanFileError(f"{path}: no such file") from None
+    except (OSError, ValueError, EOFError) as exc:
+        raise PlanFileError(f"{path}: not a readable plan file ({exc})") from None
+    missing = [k for k in PLAN_KEYS if k not in d]
+    if missing:
+        raise PlanFileError(f"{path}: not a plan file (missing {', '.join(missing)})")
+    version = int(d.get("format_version", -1))
+    if version != PLAN_FORMAT_VERSION:
+        raise PlanFileError(f"{path}: format_version {version} is not supported (this featherfall reads "
+                            f"{PLAN_FORMAT_VERSION})")
+    f, n = d["positions"].shape[:2]
+    for k, shape in (("velocities", (f, n, 3)), ("orientations", (f, n, 4)), ("annotations", (f, n)),
+                     ("names", (n,))):
+        if d[k].shape != shape:
+            raise PlanFileError(f"{path}: {k} has shape {d[k].shape}, expected {shape}")
+    if scene is not None:
+        names = [str(x) for x in d["names"]]
+        if names != scene.object_names:
+            extra = sorted(set(names) - set(scene.object_names))
+            lack = sorted(set(scene.object_names) - set(names))
+            what = (f"objects {extra} are not in the scene" if extra else
+                    f"objects {lack} of the scene are missing" if lack else "objects are in another order")
+            raise PlanFileError(f"{path}: does not match scene {scene.source}: {what}")
+        if f != scene.frames:
+            raise PlanFileError(f"{path}: has {f} frames but scene {scene.source} has {scene.frames}")
+        if abs(float(d["fps"]) - scene.fps) > 1e-9:
+            raise PlanFileError(f"{path}: fps {float(d['fps']):g} differs from the scene's {scene.fps:g}")
+    return d
+
+
 def _json_default(o):
     if isinstance(o, np.generic):
         return o.item()

@@ -8,6 +8,7 @@ from scipy import stats
 from ..database.segment import curvature
 from ..database.store import MotionDatabase
 from ..scene import Scene
+from ..spacetime.coherence import group_coherence
 from .problem import Workspace
 
 
@@ -139,4 +140,5 @@ def build_report(scene: Scene, db: MotionDatabase, plans, positions, velocities,
         "timings": dict(timings),
         "rrt": rrt,
         "style": style_statistics(db, planned_paths, scene.fps, anchors, seed=scene.seed),
+        "coherence": group_coherence(positions, velocities),
     }
