@@ -1,0 +1,111 @@
+"""Fitting the parametric spacetime vortex (App. C, Eq. 13) to forces sampled along a
+trajectory stretch annotated ``vortex`` (§5: "we fit the parametric spatiotemporal vortex
+model to the estimated forces at the points along that segment").
+
+Parameters fitted: centre c (3), axis direction (2 angles), half-length L, strength ω,
+centre in time t0, duration (FWHM of G) and core radius rc, so p1 = c − L â, p2 = c + L â.
+Positive quantities are fitted through their logarithms.  The fit is a nonlinear least
+squares problem (``scipy.optimize.least_squares``, trust-region reflective) on the
+difference between the model's acceleration and the sampled forces.
+
+The initial guess comes from the samples themselves: a vortex force is azimuthal, hence
+perpendicular to the axis, so the axis starts as the direction least present in the
+forces (smallest singular vector); the centre, the time and the duration start as the
+force-weighted mean position, mean time and 2.355 × standard deviation of time; the
+strength is scaled to match the mean force magnitude.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..fields import SpacetimeVortex
+
+
+@dataclass
+class VortexFit:
+    vortex: SpacetimeVortex
+    rms_residual: float  # m/s^2
+    rms_force: float  # m/s^2, of the samples
+    iterations: int
+    success: bool
+
+    @property
+    def relative_residual(self) -> float:
+        return self.rms_residual / self.rms_force if self.rms_force > 0 else 0.0
+
+
+def _unpack(theta: np.ndarray) -> SpacetimeVortex:
+    c = theta[0:3]
+    az, el = theta[3], theta[4]
+    a = np.array([math.cos(el) * math.cos(az), math.sin(el), math.cos(el) * math.sin(az)])
+    half = math.exp(theta[5])
+    return SpacetimeVortex(tuple(c - half * a), tuple(c + half * a), float(theta[6]), float(theta[7]),
+                           math.exp(theta[8]), math.exp(theta[9]))
+
+
+def _pack(v: SpacetimeVortex) -> np.ndarray:
+    a = v.axis
+    half = 0.5 * float(np.linalg.norm(np.asarray(v.p2) - np.asarray(v.p1)))
+    el = math.asin(max(-1.0, min(1.0, a[1])))
+    az = math.atan2(a[2], a[0])
+    duration = v.duration if math.isfinite(v.duration) else 1e3
+    return np.array([*v.centre, az, el, math.log(half), v.strength, v.t0, math.log(duration),
+                     math.log(max(v.core_radius, 1e-3))])
+
+
+def initial_guess(points: np.ndarray, times: np.ndarray, forces: np.ndarray) -> SpacetimeVortex:
+    """A starting vortex from the samples (see the module docstring)."""
+    w = np.linalg.norm(forces, axis=1) + 1e-12
+    c = (points * w[:, None]).sum(0) / w.sum()
+    t0 = float((times * w).sum() / w.sum())
+    sd = float(np.sqrt((w * (times - t0) ** 2).sum() / w.sum()))
+    _, _, vt = np.linalg.svd(forces, full_matrices=True)
+    axis = vt[-1]
+    extent = float(np.sqrt(np.mean(np.sum((points - c) ** 2, axis=1)))) + 0.05
+    guess = SpacetimeVortex(tuple(c - extent * axis), tuple(c + extent * axis), 1.0, t0,
+                            max(2.355 * sd, 0.5), max(0.3 * extent, 0.05))
+    # strength and sign of the circulation: least-squares scale of the unit-strength model
+    model = _model(_pack(guess), points, times)
+    num = float(np.sum(model * forces))
+    den = float(np.sum(model * model)) or 1.0
+    strength = num / den if den > 0 else 1.0
+    return SpacetimeVortex(guess.p1, guess.p2, strength if strength != 0 else 1.0, t0, guess.duration,
+                           guess.core_radius)
+
+
+def _model(theta, points, times):
+    v = _unpack(theta)
+    # evaluate the vortex at each sample's own time (G(t) varies per sample)
+    f = SpacetimeVortex(v.p1, v.p2, v.strength, 0.0, math.inf, v.core_radius).evaluate(points, 0.0)
+    s = (times - v.t0) / v.duration
+    return f * np.exp(-4 * math.log(2) * s * s)[:, None]
+
+
+def fit_vortex(points: np.ndarray, times: np.ndarray, forces: np.ndarray,
+               init: SpacetimeVortex | None = None, max_nfev: int = 400) -> VortexFit:
+    """Least-squares fit of Eq. 13 × G(t) to sampled accelerations.
+
+    points (n, 3) metres, times (n,) seconds, forces (n, 3) m/s²; n ≥ 10 recommended.
+    ``init`` (e.g. the previous iteration's vortex) replaces the data-driven initial guess.
+    """
+    points = np.asarray(points, float)
+    times = np.asarray(times, float)
+    forces = np.asarray(forces, float)
+    if points.shape != forces.shape or points.ndim != 2 or points.shape[1] != 3 or len(times) != len(points):
+        raise ValueError("fit_vortex: points and forces must be (n, 3) and times (n,)")
+    if len(points) < 4:
+        raise ValueError(f"fit_vortex: need at least 4 samples, got {len(points)}")
+    start = _pack(init if init is not None else initial_guess(points, times, forces))
+
+    def residual(theta):
+        return (_model(theta, points, times) - forces).ravel()
+
+    res = least_squares(residual, start, method="trf", max_nfev=max_nfev, x_scale="jac")
+    rms = float(np.sqrt(np.mean(res.fun ** 2) * 3))
+    rms_f = float(np.sqrt(np.mean(np.sum(forces ** 2, axis=1))))
+    return VortexFit(_unpack(res.x), rms, rms_f, int(res.nfev), bool(res.success))
