@@ -22,8 +22,9 @@ def y_up_axes(ax, lower, upper) -> None:
 
 
 def plot_database(db: MotionDatabase, out: Path, *, max_segments: int = 400, seed: int = 0) -> Path:
-    """Write a PNG with a 3D view and a side view (x–y) of up to ``max_segments``
-    segments, placed where they were traced, each piece coloured by its annotation."""
+    """Write a PNG with a 3D view and a side view (x–y) of whole traced trajectories (about
+    ``max_segments`` segments in all), each segment placed back where it was traced and every
+    piece coloured by its annotation."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -33,10 +34,17 @@ def plot_database(db: MotionDatabase, out: Path, *, max_segments: int = 400, see
 
     rng = np.random.default_rng(seed)
     pieces, labels = [], []
-    total = sum(g.n for g in db.groups)
+    # whole traced trajectories: pick (simulation, trajectory) sources and draw all their segments
+    owners = np.concatenate([g.source[:, :2] for g in db.groups]) if db.groups else np.zeros((0, 2), int)
+    unique = np.unique(owners, axis=0)
+    per_traj = max(1.0, sum(g.n for g in db.groups) / max(len(unique), 1))
+    pick = unique[rng.choice(len(unique), size=min(len(unique), max(1, int(max_segments / per_traj))),
+                             replace=False)] if len(unique) else unique
+    chosen = {(int(a), int(b)) for a, b in pick}
     for g in db.groups:
-        k = max(1, round(max_segments * g.n / max(total, 1)))
-        idx = np.sort(rng.choice(g.n, size=min(k, g.n), replace=False))
+        idx = np.flatnonzero([(int(a), int(b)) in chosen for a, b in g.source[:, :2]])
+        if len(idx) == 0:
+            continue
         pts = g.world(idx)
         ann = g.annotation[idx]
         for p, a in zip(pts, ann):
@@ -52,7 +60,7 @@ def plot_database(db: MotionDatabase, out: Path, *, max_segments: int = 400, see
     # world Y is up: draw (x, z, y) so matplotlib's vertical axis is Y
     ax.add_collection3d(Line3DCollection(segs[:, :, [0, 2, 1]], colors=colours, linewidths=0.7, alpha=0.8))
     y_up_axes(ax, lo, hi)
-    ax.set_title("segments where traced")
+    ax.set_title("traced trajectories")
     ax2 = fig.add_subplot(1, 2, 2)
     ax2.add_collection(LineCollection(segs[:, :, [0, 1]], colors=colours, linewidths=0.7, alpha=0.8))
     ax2.set_xlim(lo[0], hi[0])
@@ -67,7 +75,7 @@ def plot_database(db: MotionDatabase, out: Path, *, max_segments: int = 400, see
     ax2.legend(handles=[Line2D([], [], color=COLOURS[1], label=f"vortex ({100 * share:.0f}% of points)"),
                         Line2D([], [], color=COLOURS[0], label="laminar")], loc="upper right")
     fig.suptitle(f"{db.path.name}: style {db.style}, {db.meta['simulations']} simulations, "
-                 f"{db.meta['segments']} segments ({len(segs) and len(pieces)} drawn)")
+                 f"{db.meta['segments']} segments; {len(chosen)} trajectories drawn ({len(pieces)} segments)")
     fig.tight_layout()
     out = Path(out)
     fig.savefig(out)
