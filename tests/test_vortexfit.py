@@ -60,3 +60,43 @@ def test_bad_input():
         fit_vortex(np.zeros((3, 3)), np.zeros(3), np.ones((3, 3)))
     with pytest.raises(ValueError, match=r"\(n, 3\)"):
         fit_vortex(np.zeros((5, 2)), np.zeros(5), np.ones((5, 2)))
+
+
+def _simulate(ext_fn, frames=3):
+    from featherfall.sph import SPHParams, frame_step, make_gas_block
+
+    gas = make_gas_block((0, 0, 0), (1.2, 1.2, 1.2), 0.3, 1.2)
+    p = SPHParams.for_spacing(0.3)
+    X, V = [gas.x.copy()], [np.zeros_like(gas.x)]
+    for _ in range(frames):
+        x, v = frame_step(X[-1], V[-1], gas.m, gas.kind, p, external=ext_fn(X[-1]))
+        X.append(x)
+        V.append(v)
+    return np.array(X), np.array(V), gas, p
+
+
+def test_forces_estimated_from_a_simulated_sequence():
+    """A uniform external field is recovered exactly: SPH forces depend only on relative
+    positions and velocities (Galilean invariance), so the field adds Δt·F to every velocity."""
+    from featherfall.spacetime.vortexfit import estimate_forces
+
+    e = np.array([0.4, -0.2, 0.3])
+    X, V, gas, p = _simulate(lambda x: np.tile(e, (len(x), 1)))
+    F = estimate_forces(X, V, gas.m, gas.kind, p)
+    assert np.all(F[0] == 0)
+    np.testing.assert_allclose(F[1:], np.broadcast_to(e, F[1:].shape), atol=1e-8)
+
+
+def test_forces_estimated_for_a_swirling_field():
+    """A non-uniform field is recovered only to first order: within one frame the gas's pressure and
+    viscosity already respond to the motion the field drives.  Stated bound for a solid-body swirl
+    of a free 1.2 m block: 35 % of the field's size (measured 27 %)."""
+    from featherfall.spacetime.vortexfit import estimate_forces
+
+    omega = np.array([0.0, 1.0, 0.0])
+    swirl = lambda x: np.cross(omega, x - 0.6)
+    X, V, gas, p = _simulate(swirl)
+    F = estimate_forces(X, V, gas.m, gas.kind, p)
+    want = np.stack([swirl(x) for x in X[:-1]])
+    err = np.abs(F[1:] - want).max() / np.abs(want).max()
+    assert err < 0.35, err

@@ -109,3 +109,23 @@ def fit_vortex(points: np.ndarray, times: np.ndarray, forces: np.ndarray,
     rms = float(np.sqrt(np.mean(res.fun ** 2) * 3))
     rms_f = float(np.sqrt(np.mean(np.sum(forces ** 2, axis=1))))
     return VortexFit(_unpack(res.x), rms, rms_f, int(res.nfev), bool(res.success))
+
+
+def estimate_forces(X: np.ndarray, V: np.ndarray, m: np.ndarray, kind: np.ndarray, params) -> np.ndarray:
+    """External accelerations F (frames, n, 3), m/s², that the state sequence needs beyond the
+    SPH forces and gravity (§5: "given an estimate of x and v, we can estimate F from Eq. 9").
+
+    Fᵢʲ = (vᵢʲ − ṽᵢʲ) / Δt with ṽʲ the SPH prediction of frame j from frame j−1 without any
+    external field (``sph.frame_step``), Δt the frame time: a constant external acceleration over
+    a frame adds Δt·F to every velocity to first order.  A uniform field is recovered exactly
+    (SPH forces depend only on relative positions and velocities); a non-uniform one only to
+    first order, since the gas already responds within the frame (27 % on a solid-body swirl of a
+    free 1.2 m block, tests/test_vortexfit.py).  Frame 0 has no estimate (zeros).
+    """
+    from ..sph import frame_step
+
+    F = np.zeros_like(V)
+    for j in range(1, len(X)):
+        _, vt = frame_step(X[j - 1], V[j - 1], m, kind, params)
+        F[j] = (V[j] - vt) / params.dt_frame
+    return F
