@@ -1,0 +1,86 @@
+"""The spacetime optimisation problem built from a scene and its plan (§5).
+
+Variables S: positions X and velocities V of every particle at every frame, (frames, n, 3).
+Gas particles fill the scene's domain on a regular lattice with zero velocity (§5: "the gas
+particles are initially positioned on a regular grid with zero velocities"); each object is a
+small rigid cluster (a flat disc of ``particles_per_object`` particles, the object's size across,
+its mass split equally — §2: "each object is approximated with a small number of particles"),
+translated along its planned centre of mass with the planned velocities.  The paper uses 2500
+gas particles and 125 object particles; ``gas_spacing`` sets the first (4/14 m: 2744 in a 4 m
+cube), ``particles_per_object`` the second (5 per object: 125 for 25 leaves).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..planning.plan import read_plan
+from ..scene import Scene
+from ..sph import Particles, SPHParams, make_gas_block, make_object_cluster
+from .constraints import ConstraintSet
+
+
+@dataclass
+class OptimisationProblem:
+    """Everything the solver needs: initial variables, particle properties, constraints.
+
+    X0, V0: (frames, n, 3) initial positions and velocities; m (n,) kg; kind (n,) int8 (0 gas,
+    k ≥ 1 object k−1); members[o]: particle indices of object o; offsets[o]: (k, 3) cluster
+    shape about its centre; planned: (frames, objects, 3) planned centres; names: object names.
+    """
+
+    scene: Scene
+    params: SPHParams
+    X0: np.ndarray
+    V0: np.ndarray
+    m: np.ndarray
+    kind: np.ndarray
+    members: list[np.ndarray]
+    offsets: list[np.ndarray]
+    planned: np.ndarray
+    planned_velocities: np.ndarray
+    annotations: np.ndarray
+    names: list[str]
+    constraints: ConstraintSet
+
+    @property
+    def n_gas(self) -> int:
+        return int(np.sum(self.kind == 0))
+
+    def centres(self, X: np.ndarray) -> np.ndarray:
+        """Object centres of mass (frames, objects, 3) from particle positions."""
+        return np.stack([np.einsum("k,fkd->fd", self.constraints.weights[o], X[:, idx])
+                         for o, idx in enumerate(self.members)], axis=1)
+
+    @classmethod
+    def from_plan(cls, scene: Scene, plan_path: str | Path, *, gas_spacing: float = 4.0 / 14,
+                  particles_per_object: int = 5, params: SPHParams | None = None) -> "OptimisationProblem":
+        """Build the problem; the plan must match the scene (``read_plan`` raises otherwise)."""
+        plan = read_plan(plan_path, scene)
+        lo, hi = (np.asarray(a, float) for a in scene.domain)
+        gas = make_gas_block(lo, hi, gas_spacing)
+        params = params or SPHParams.for_spacing(gas_spacing, dt_frame=1.0 / scene.fps)
+        P = plan["positions"]
+        F, n_obj, _ = P.shape
+        clusters, offsets = [], []
+        for o, obj in enumerate(scene.objects):
+            c = make_object_cluster(P[0, o], obj.size, obj.mass, particles_per_object, o)
+            clusters.append(c)
+            offsets.append(c.x - P[0, o])
+        parts = Particles.concat(gas, *clusters)
+        n = len(parts.m)
+        members, start = [], len(gas.m)
+        for c in clusters:
+            members.append(np.arange(start, start + len(c.m)))
+            start += len(c.m)
+        X0 = np.repeat(parts.x[None], F, axis=0)
+        V0 = np.zeros((F, n, 3))
+        for o, idx in enumerate(members):
+            X0[:, idx] = P[:, o, None, :] + offsets[o][None]
+            V0[:, idx] = plan["velocities"][:, o, None, :]
+        cs = ConstraintSet.from_scene(scene, members, parts.m)
+        return cls(scene, params, X0, V0, parts.m, parts.kind, members, offsets, P.copy(),
+                   plan["velocities"].copy(), plan["annotations"].copy(), [str(s) for s in plan["names"]], cs)
