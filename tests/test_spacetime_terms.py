@@ -89,9 +89,20 @@ def test_smoothness_gradient_matches_finite_differences():
             nb = np.flatnonzero(dense[i])
             if len(nb):
                 ref += 0.3 * np.sum((V[j, i] - V[j, nb].mean(0)) ** 2)
-            ks = [k for k in range(max(0, j - 2), min(7, j + 3)) if k != j]
-            ref += 0.7 * np.sum((V[j, i] - V[ks, i].mean(0)) ** 2)
+            wj = min(2, j, 6 - j)
+            ks = [k for k in range(j - wj, j + wj + 1) if k != j]
+            if ks:
+                ref += 0.7 * np.sum((V[j, i] - V[ks, i].mean(0)) ** 2)
     assert t.value == pytest.approx(ref, rel=1e-12)
+
+
+def test_smoothness_is_zero_for_a_constant_acceleration():
+    t = np.arange(9)[:, None, None]
+    V = np.array([0.1, -0.4, 0.2]) + t * np.array([0.0, -0.327, 0.05])  # v linear in time
+    V = np.repeat(V, 3, axis=1)
+    ops = [spatial_mean_operator([[1, 2], [0, 2], [0, 1]], 3)] * 9
+    term = SmoothnessTerm(ops, w=3)(V)
+    assert term.value < 1e-26 and np.abs(term.grad_v).max() < 1e-12
 
 
 def test_smoothness_is_zero_for_a_uniform_velocity_field():
@@ -103,9 +114,10 @@ def test_smoothness_is_zero_for_a_uniform_velocity_field():
 
 def test_operators():
     T = temporal_mean_operator(5, 2).toarray()
-    np.testing.assert_allclose(T.sum(1), 1.0)
+    np.testing.assert_allclose(T.sum(1), [0, 1, 1, 1, 0])  # the end frames have no temporal term
     assert np.all(np.diag(T) == 0)
-    np.testing.assert_allclose(T[0], [0, 0.5, 0.5, 0, 0])
+    np.testing.assert_allclose(T[1], [0.5, 0, 0.5, 0, 0])  # the window shrinks symmetrically
+    np.testing.assert_allclose(T[2], [0.25, 0.25, 0, 0.25, 0.25])
     A = spatial_mean_operator([[1, 2, 0], []], 3).toarray()
     np.testing.assert_allclose(A[0], [0, 0.5, 0.5])  # the particle itself is never its own neighbour
     np.testing.assert_allclose(A[1], 0)

@@ -8,9 +8,9 @@ needed for exact gradients; any predictor with that interface plugs in.
 
 * E_x = Σ_ij |x̃ᵢʲ − xᵢʲ|²,  E_v = Σ_ij |ṽᵢʲ − vᵢʲ|²  (Eq. 3), over frames j ≥ 1.
 * E_c = Σ_ij c31 |vᵢʲ − mean_{k∈Nᵢʲ} vₖʲ|² + c32 |vᵢʲ − mean_{0<|k−j|≤w} vᵢᵏ|²  (Eq. 4).
-  The temporal mean is over the 2w neighbouring frames of the same particle (clipped at the
-  ends of the animation); the paper's sum from j−w to j+w over 2w reads as excluding frame j
-  itself.  Neighbour sets Nᵢʲ are held fixed while a gradient is evaluated (they change only
+  The temporal mean is over the 2w neighbouring frames of the same particle (the paper's sum
+  from j−w to j+w over 2w reads as excluding frame j itself); near the ends the window shrinks
+  symmetrically, so a constant acceleration costs nothing.  Neighbour sets Nᵢʲ are held fixed while a gradient is evaluated (they change only
   when particles cross the neighbourhood radius, where E_c is not differentiable) and are
   rebuilt between iterations by the optimiser.
 """
@@ -84,13 +84,18 @@ def spatial_mean_operator(neighbours: list[np.ndarray], n: int) -> sp.csr_matrix
 
 
 def temporal_mean_operator(frames: int, w: int) -> sp.csr_matrix:
-    """(frames, frames): row j averages frames k with 0 < |k − j| <= w inside [0, frames)."""
+    """(frames, frames): row j averages frames k with 0 < |k − j| <= w_j, where the window
+    w_j = min(w, j, frames − 1 − j) shrinks symmetrically near the ends, so a velocity that
+    changes linearly in time (a constant acceleration, e.g. a free fall) is its own mean and costs
+    nothing; the first and last frames have no temporal term (an empty row)."""
     rows, cols, vals = [], [], []
     for j in range(frames):
-        ks = [k for k in range(max(0, j - w), min(frames, j + w + 1)) if k != j]
-        rows += [j] * len(ks)
-        cols += ks
-        vals += [1.0 / len(ks)] * len(ks)
+        wj = min(w, j, frames - 1 - j)
+        ks = [k for k in range(j - wj, j + wj + 1) if k != j]
+        if ks:
+            rows += [j] * len(ks)
+            cols += ks
+            vals += [1.0 / len(ks)] * len(ks)
     return sp.csr_matrix((vals, (rows, cols)), shape=(frames, frames))
 
 
@@ -128,9 +133,9 @@ class SmoothnessTerm:
             r = np.where(has, V[j] - A @ V[j], 0.0)
             value += self.c31 * float(np.sum(r * r))
             g[j] += 2 * self.c31 * (r - A.T @ r)
-        T = self._temporal  # temporal part, per particle and axis: |(I - T) v|^2 along frames
+        T = self._temporal  # temporal part, per particle and axis: |D (I - T) v|^2 along frames
         flat = V.reshape(F, -1)
-        r = flat - T @ flat
+        r = np.where((T.getnnz(axis=1) > 0)[:, None], flat - T @ flat, 0.0)
         value += self.c32 * float(np.sum(r * r))
         g += (2 * self.c32 * (r - T.T @ r)).reshape(V.shape)
         return TermValue("E_c", value, np.zeros_like(V), g)
