@@ -210,6 +210,54 @@ def plan(
               f"found within the time limit (target walled in?); best effort written to {npz}, marked failed")
 
 
+@app.command("optimize")
+def optimize_cmd(
+    scene: Path = typer.Argument(..., help="Scene file (.toml)."),
+    plan: Path = typer.Option(..., "--plan", help="The plan to start from (DIR/plan.npz)."),
+    out: Path = typer.Option(..., "--out", help="Output folder: optimized.npz, report.json (optimization)."),
+    method: str = typer.Option("lbfgs", help="lbfgs | pgd"),
+    outer: int = typer.Option(3, help="Alternations of vortex fitting and state optimisation."),
+    iterations: int = typer.Option(10, help="Iterations per alternation."),
+    window: Optional[int] = typer.Option(None, help="Optimise disjoint windows of this many frames in turn."),
+    gas_spacing: float = typer.Option(4.0 / 14, help="Gas particle spacing, m (4/14 m: 2744 in a 4 m cube)."),
+    particles_per_object: int = typer.Option(5, help="Particles in each object's rigid cluster."),
+) -> None:
+    """Make the planned motion physically coherent: SPH gas and object particles, hard constraints,
+    alternating vortex fitting (§5).  Ctrl-C writes the best iterate; a rerun resumes."""
+    from .planning import PlanFileError
+    from .scene import SceneError, load_scene
+    from .spacetime.run import run_optimisation
+    from .spacetime.solver import OptimiseOptions
+
+    try:
+        sc = load_scene(scene)
+        opts = OptimiseOptions(method=method, outer=outer, iterations=iterations, window=window)
+    except (SceneError, ValueError) as exc:
+        _fail(str(exc))
+    if out.exists() and not out.is_dir():
+        _fail(f"--out {out}: exists and is not a folder")
+    try:
+        with _RichProgress() as prog:
+            prog.start(outer * iterations + 1, "optimisation iterations")
+
+            def show(info):
+                prog.advance(1)
+                prog.message(f"iteration {info['iteration']}: E = {info['cost']:.6g} (E_x {info['E_x']:.3g}, "
+                             f"E_v {info['E_v']:.3g}, E_c {info['E_c']:.3g}), constraint error "
+                             f"{info['constraint_error']:.2e}")
+
+            sec = run_optimisation(sc, plan, out, opts, gas_spacing=gas_spacing,
+                                   particles_per_object=particles_per_object, progress=show)
+    except PlanFileError as exc:
+        _fail(str(exc))
+    state = "interrupted (best iterate written; rerun to resume)" if sec["interrupted"] else "done"
+    typer.echo(f"wrote {out / 'optimized.npz'}: {state}; E {sec['cost'][0]:.6g} -> {sec['cost'][-1]:.6g} in "
+               f"{sec['iterations']} iterations, max constraint error {sec['max_constraint_error']:.2e}, "
+               f"{sec['seconds']:.1f} s")
+    if sec["interrupted"]:
+        raise typer.Exit(130)
+
+
 def main() -> None:  # pragma: no cover - entry point
     app()
 

@@ -3,8 +3,8 @@ frame j-1 ``(x, v)`` -> SPH prediction ``(x~, v~)`` of frame j, with its exact
 vector-jacobian product (:mod:`featherfall.sph.adjoint`), so that
 :func:`~featherfall.spacetime.terms.dynamics_terms` gets exact gradients of E_x and E_v.
 
-Open space only (``p.box`` must be ``None``); the adjoint's notes on what is held fixed
-apply (pair lists per substep, the viscosity switch branch).
+Open space or a closed box (mirror walls); the adjoint's notes on what is held fixed apply
+(pair and ghost lists per substep, the viscosity switch branch, wall fix-ups on their branch).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ class SPHPredictor:
     Parameters
     ----------
     m : (n,) kg; kind : (n,) int8 (0 gas, k >= 1 object k-1); p : SPHParams with
-    ``box=None``; external : None, an (n,3) array of accelerations in m/s^2 held fixed
+    open space or a closed box; external : None, an (n,3) array of accelerations in m/s^2 held fixed
     for every frame, or a callable ``frame -> (n,3) array`` (the field acting while
     predicting frame ``frame`` from ``frame - 1``). The external field is data, not a
     variable: no gradient flows to it.
@@ -32,8 +32,6 @@ class SPHPredictor:
     """
 
     def __init__(self, m, kind, p: SPHParams, external=None):
-        if p.box is not None:
-            raise NotImplementedError("SPHPredictor: walls (SPHParams.box) are not differentiated; use box=None")
         self.m = np.ascontiguousarray(m, dtype=np.float64)
         self.kind = np.ascontiguousarray(kind, dtype=np.int8)
         if self.m.ndim != 1 or self.kind.shape != self.m.shape:

@@ -56,13 +56,19 @@ class OptimisationProblem:
                          for o, idx in enumerate(self.members)], axis=1)
 
     @classmethod
-    def from_plan(cls, scene: Scene, plan_path: str | Path, *, gas_spacing: float = 4.0 / 14,
+    def from_plan(cls, scene: Scene, plan_path: str | Path, *, gas_spacing: float | None = 4.0 / 14,
                   particles_per_object: int = 5, params: SPHParams | None = None) -> "OptimisationProblem":
-        """Build the problem; the plan must match the scene (``read_plan`` raises otherwise)."""
+        """Build the problem; the plan must match the scene (``read_plan`` raises otherwise).
+        ``gas_spacing=None`` builds objects without gas (for tests and studies of the objects alone;
+        the SPH parameters then follow a 4/14 m spacing)."""
         plan = read_plan(plan_path, scene)
         lo, hi = (np.asarray(a, float) for a in scene.domain)
-        gas = make_gas_block(lo, hi, gas_spacing)
-        params = params or SPHParams.for_spacing(gas_spacing, dt_frame=1.0 / scene.fps)
+        spacing = gas_spacing if gas_spacing is not None else 4.0 / 14
+        gas = make_gas_block(lo, hi, spacing) if gas_spacing is not None else \
+            Particles(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int8))
+        # the air is closed in by the domain's walls (mirror particles), as the database's gas is
+        params = params or SPHParams.for_spacing(spacing, dt_frame=1.0 / scene.fps,
+                                                 box=(tuple(lo), tuple(hi)) if gas_spacing is not None else None)
         P = plan["positions"]
         F, n_obj, _ = P.shape
         clusters, offsets = [], []

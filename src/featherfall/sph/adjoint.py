@@ -1,7 +1,7 @@
 """Reverse mode (vector-Jacobian products) of the SPH predictor, for exact gradients of
 the spacetime dynamics terms E_x, E_v (paper section 5).
 
-One substep of :func:`featherfall.sph.step.substep` (open space, ``p.box is None``) is::
+One substep of :func:`featherfall.sph.step.substep` (in open space; walls below) is::
 
     rho_i = m_i W(0) + sum_j m_j W(r_ij)                       summation density
     q_i   = P(rho_i) / rho_i^2,  P = P0 ((rho/rho0)^gamma - 1)  Tait, Eq. 12
@@ -20,10 +20,26 @@ list only at ``r = 2 h``, where the Wendland C2 kernel vanishes together with it
 two derivatives, so every term (density, pressure force, viscosity, XSPH) goes to zero
 smoothly and the gradient computed on the fixed list is the gradient of the real map.
 
+Walls (``p.box``): each mirror particle of :func:`featherfall.sph.step.mirror_ghosts` is
+a linear image of its source, ``x_g = F x_s + b``, ``v_g = F v_s`` (``F = diag(flip)``, entries
++-1; ``b`` is twice the wall coordinate on the flipped axes, 0 elsewhere), with the source's
+mass, kind and density ``rho_g = rho_s``. The ghost list ``(src, flip, b)`` is held fixed like
+the pair list; the three reverse pair loops run on the augmented (real + ghost) set and the
+ghost cotangents are folded back onto the sources (``F^T = F``; the ghost density cotangent
+onto the source density, before the density loop, since the ghost's own summed density is
+discarded by the forward pass). Holding the list fixed loses nothing for states inside the
+box: a ghost appears or disappears when its source crosses the distance ``2 h`` from a wall,
+and then it lies at least ``2 h`` (along that wall's normal alone) from every particle inside
+the box, where the kernel and its first two derivatives vanish. The post-drift fix-ups
+(:func:`featherfall.sph.step._walls`) are differentiated on the branch taken: a gas
+reflection ``x -> 2 w - x`` has slope -1, ``v -> +-|v|`` has slope ``+-sign(v)``, a clipped
+coordinate slope 0; an object cluster shifted back moves with its extreme particle
+(``x_l -> x_l + lo - min_k x_k``) and its zeroed outward velocity components have slope 0.
+
 What is not differentiable: the viscosity switch ``v_ij . x_ij < 0`` (``Pi_ij`` is
 continuous at the switch, its derivative jumps when ``alpha > 0``; the branch taken by the
-forward pass is differentiated) and the walls (``p.box``), whose reflections are
-clipping operations; walls are not supported here (``NotImplementedError``). Coincident
+forward pass is differentiated) and the wall fix-ups at the instant a particle reaches a
+wall (the branch taken is differentiated, as above). Coincident
 particles are harmless: ``G(r) x_ij`` is differentiable at ``x_ij = 0`` (the ``G'(r)/r``
 factor is multiplied by two factors of ``x_ij``), and its term is taken as its limit 0.
 """
@@ -39,7 +55,7 @@ from .forces import accelerations, density, xsph_correction
 from .kernels import grad_factor, w_scalar
 from .model import SPHParams
 from .neighbours import neighbour_pairs
-from .step import _check, _rigid_mean
+from .step import _check, _rigid_mean, _walls, mirror_ghosts
 
 _C1 = 105.0 / (16.0 * math.pi)
 
@@ -215,56 +231,211 @@ def _rigid_mean_T(g, m, kind):
     return out
 
 
-def _no_walls(p: SPHParams):
-    if p.box is not None:
-        raise NotImplementedError(
-            "SPH adjoint: mirror-particle walls (SPHParams.box) are not supported; "
-            "only open space (box=None) is differentiated")
+def _scatter_add(out, idx, vals):
+    """``out[idx] += vals`` with repeated indices summed (``out`` (n,) or (n, 3))."""
+    if idx.size == 0:
+        return out
+    n = out.shape[0]
+    if out.ndim == 1:
+        out += np.bincount(idx, weights=vals, minlength=n)
+    else:
+        for c in range(out.shape[1]):
+            out[:, c] += np.bincount(idx, weights=vals[:, c], minlength=n)
+    return out
 
 
-def _pairs(x, p, pairs):
+def wall_ghosts(x, p: SPHParams):
+    """The mirror particles the forward step creates at ``x`` (``p.box`` set), as the linear
+    map held fixed by the adjoint: ``(src (g,) int64, flip (g,3), b (g,3))`` with ghost
+    positions ``x[src] * flip + b`` (bitwise equal to :func:`featherfall.sph.step.mirror_ghosts`)
+    and ghost velocities ``v[src] * flip``. ``None`` in open space."""
+    if p.box is None:
+        return None
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    xg, src, flip = mirror_ghosts(x, p.box, p.support)
+    lo2 = 2.0 * np.asarray(p.box[0], dtype=np.float64)
+    hi2 = 2.0 * np.asarray(p.box[1], dtype=np.float64)
+    # on a flipped axis xg = 2 w - x_s; recover which wall w from xg + x_s (rounding only)
+    ssum = xg + x[src]
+    wall = np.where(np.abs(ssum - lo2) <= np.abs(ssum - hi2), lo2, hi2)
+    b = np.where(flip < 0, wall, 0.0)
+    return (np.ascontiguousarray(src, dtype=np.int64), np.ascontiguousarray(flip, dtype=np.float64),
+            np.ascontiguousarray(b))
+
+
+def _ghosts_arg(x, p, ghosts):
+    if p.box is None:
+        if ghosts is not None:
+            raise ValueError("ghosts are only meaningful with walls (SPHParams.box set)")
+        return None
+    if ghosts is None:
+        return wall_ghosts(x, p)
+    try:
+        src, flip, b = ghosts
+    except (TypeError, ValueError):
+        raise ValueError("ghosts must be a tuple (src, flip, b) as from wall_ghosts") from None
+    src = np.ascontiguousarray(src, dtype=np.int64)
+    flip = np.ascontiguousarray(flip, dtype=np.float64)
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    g = src.shape[0]
+    if src.ndim != 1 or flip.shape != (g, 3) or b.shape != (g, 3):
+        raise ValueError(f"ghosts: src (g,), flip (g,3), b (g,3) expected, got {src.shape}, {flip.shape}, {b.shape}")
+    if g and (src.min() < 0 or src.max() >= x.shape[0]):
+        raise ValueError(f"ghosts: source indices must lie in 0..{x.shape[0] - 1}")
+    return src, flip, b
+
+
+def _augment(x, v, m, kind, ghosts):
+    """Real particles followed by their mirror images (the forward step's ordering)."""
+    if ghosts is None:
+        return x, v, m, kind
+    src, flip, b = ghosts
+    X = np.concatenate([x, x[src] * flip + b])
+    V = np.concatenate([v, v[src] * flip])
+    return X, V, np.concatenate([m, m[src]]), np.concatenate([kind, kind[src]])
+
+
+def _pairs(X, n, p, pairs):
     if pairs is None:
-        return neighbour_pairs(x, p.support)
+        return neighbour_pairs(X, p.support, n_query=n)
     pi, pj = pairs
     return np.ascontiguousarray(pi, dtype=np.int64), np.ascontiguousarray(pj, dtype=np.int64)
 
 
-def step_pairs(x, v, m, kind, p: SPHParams, dt, pairs=None, external=None):
-    """One open-space substep identical to :func:`featherfall.sph.step.step`, but on a
-    given pair list (``None``: the list the forward step would build from ``x``). A
-    superset of the true neighbour pairs gives the same result, since pairs beyond the
-    support contribute nothing. Returns ``(x1, v1)``."""
-    _no_walls(p)
+def step_pairs(x, v, m, kind, p: SPHParams, dt, pairs=None, external=None, ghosts=None):
+    """One substep identical to :func:`featherfall.sph.step.step`, but on a given pair list
+    (``None``: the list the forward step would build from ``x``) and, with walls, a given
+    ghost list (``None``: :func:`wall_ghosts` of ``x``). With walls the pair indices refer
+    to the augmented set (real particles, then ghosts). A superset of the true neighbour
+    pairs gives the same result, since pairs beyond the support contribute nothing.
+    Returns ``(x1, v1)``."""
     x, v, m, kind, external = _check(x, v, m, kind, external)
-    return _forward(x, v, m, kind, p, float(dt), _pairs(x, p, pairs), external)[:2]
+    ghosts = _ghosts_arg(x, p, ghosts)
+    X = _augment(x, v, m, kind, ghosts)[0]
+    return _forward(x, v, m, kind, p, float(dt), _pairs(X, x.shape[0], p, pairs), external, ghosts)[:2]
 
 
-def _forward(x, v, m, kind, p, dt, pairs, external):
-    rho = density(x, m, pairs, p.h, kind=kind)
-    a = accelerations(x, v, m, rho, pairs, p, external=external, kind=kind)
+def _forward(x, v, m, kind, p, dt, pairs, external, ghosts, keep=False):
+    n = x.shape[0]
+    X, V, M, K = _augment(x, v, m, kind, ghosts)
+    rho = density(X, M, pairs, p.h, kind=K)
+    ext = external
+    if ghosts is not None:
+        src, flip, _ = ghosts
+        if src.size:
+            rho[n:] = rho[src]
+        if external is not None:
+            ext = np.zeros((X.shape[0], 3))
+            ext[:n] = external
+    a = accelerations(X, V, M, rho, pairs, p, external=ext, kind=K)[:n]
     v1 = _rigid_mean(v + dt * a, m, kind)
-    dv = xsph_correction(x, v1, m, rho, pairs, p, kind=kind)
+    V1 = v1 if ghosts is None else np.concatenate([v1, v1[src] * flip])
+    dv = xsph_correction(X, V1, M, rho, pairs, p, kind=K)[:n]
     x1 = x + dt * _rigid_mean(v1 + dv, m, kind)
-    return x1, v1, rho
+    x1w, v1w = x1, v1
+    if p.box is not None:
+        x1w, v1w = _walls(x1.copy(), v1.copy(), kind, p.box)
+    if keep:
+        return x1w, v1w, (X, V, V1, M, K, rho, x1, v1)
+    return x1w, v1w
 
 
-def _step_vjp(x, v, m, kind, p, dt, pairs, external, gx1, gv1):
-    x1, v1, rho = _forward(x, v, m, kind, p, dt, pairs, external)
+def _walls_vjp(x1, v1, kind, box, gx, gv):
+    """Transpose of the derivative of :func:`featherfall.sph.step._walls` at the pre-fix-up
+    state ``(x1, v1)``, on the branch that state takes; ``(gx, gv)`` are the cotangents of
+    its outputs. Returns the cotangents of ``(x1, v1)``."""
+    lo = np.asarray(box[0], dtype=np.float64)
+    hi = np.asarray(box[1], dtype=np.float64)
+    x = x1.copy()
+    v = v1.copy()
+    fx = np.ones_like(x)
+    fv = np.ones_like(v)
+    gas = kind == 0
+    # replay the gas reflections in the forward order, recording each coordinate's slope
+    for a in range(3):
+        below = gas & (x[:, a] < lo[a])
+        x[below, a] = 2 * lo[a] - x[below, a]
+        fx[below, a] *= -1.0
+        fv[below, a] *= np.sign(v[below, a])
+        v[below, a] = np.abs(v[below, a])
+        above = gas & (x[:, a] > hi[a])
+        x[above, a] = 2 * hi[a] - x[above, a]
+        fx[above, a] *= -1.0
+        fv[above, a] *= -np.sign(v[above, a])
+        v[above, a] = -np.abs(v[above, a])
+    clipped = gas[:, None] & ((x < lo) | (x > hi))
+    fx[clipped] = 0.0
+    gx_in = gx * fx
+    gv_in = gv * fv
+    for k in np.unique(kind[kind > 0]):
+        idx = np.nonzero(kind == k)[0]
+        xs = x[idx]
+        cmin = xs.min(axis=0)
+        cmax = xs.max(axis=0)
+        dlo = lo - cmin
+        dhi = cmax - hi
+        shift = np.maximum(dlo, 0.0) - np.maximum(dhi, 0.0)
+        if not np.any(shift != 0):
+            continue
+        vel = v[idx]
+        outward = ((shift > 0) & (vel < 0)) | ((shift < 0) & (vel > 0))
+        gvk = gv_in[idx]
+        gvk[outward] = 0.0
+        gv_in[idx] = gvk
+        tot = gx[idx].sum(axis=0)  # every particle of the cluster moves with the shift
+        amin = idx[np.argmin(xs, axis=0)]
+        amax = idx[np.argmax(xs, axis=0)]
+        for a in range(3):
+            if dlo[a] > 0:
+                gx_in[amin[a], a] -= tot[a]
+            if dhi[a] > 0:
+                gx_in[amax[a], a] -= tot[a]
+    return gx_in, gv_in
+
+
+def _step_vjp(x, v, m, kind, p, dt, pairs, external, gx1, gv1, ghosts=None):
+    _, _, (X, V, V1, M, K, rho, x1, v1) = _forward(x, v, m, kind, p, dt, pairs, external, ghosts,
+                                                   keep=True)
     pi, pj = pairs
     n = x.shape[0]
-    gx = np.array(gx1, dtype=np.float64, copy=True)
-    gw = _rigid_mean_T(dt * gx, m, kind)          # cotangent of v1 + dv
-    gv1_tot = np.ascontiguousarray(gv1 + gw)
-    gdv = np.ascontiguousarray(gw)
-    grho = np.zeros(n)
-    _xsph_bwd(x, v1, m, rho, kind, pi, pj, p.h, p.epsilon_xsph, gdv, gx, gv1_tot, grho)
-    gpre = np.ascontiguousarray(_rigid_mean_T(gv1_tot, m, kind))   # cotangent of v + dt a
-    gv = gpre.copy()
-    ga = np.ascontiguousarray(dt * gpre)
-    _accel_bwd(x, v, m, rho, kind, pi, pj, p.h, p.rho0, p.p0, p.gamma, p.c0, p.alpha, p.beta,
+    N = X.shape[0]
+    if p.box is not None:
+        gx1, gv1 = _walls_vjp(x1, v1, kind, p.box, gx1, gv1)
+
+    def pad(a):
+        if N == n:
+            return np.ascontiguousarray(a)
+        out = np.zeros((N,) + a.shape[1:])
+        out[:n] = a
+        return out
+
+    gx = pad(np.array(gx1, dtype=np.float64, copy=True))
+    gw = _rigid_mean_T(dt * gx1, m, kind)          # cotangent of v1 + dv
+    gv1_tot = pad(gv1 + gw)
+    gdv = pad(gw)
+    grho = np.zeros(N)
+    _xsph_bwd(X, V1, M, rho, K, pi, pj, p.h, p.epsilon_xsph, gdv, gx, gv1_tot, grho)
+    g_v1 = gv1_tot[:n].copy()
+    if ghosts is not None:
+        src, flip, _ = ghosts
+        _scatter_add(g_v1, src, gv1_tot[n:] * flip)    # ghost velocities are flip * v1[src]
+    gpre = np.ascontiguousarray(_rigid_mean_T(g_v1, m, kind))   # cotangent of v + dt a
+    gv = pad(gpre.copy())
+    ga = pad(dt * gpre)
+    _accel_bwd(X, V, M, rho, K, pi, pj, p.h, p.rho0, p.p0, p.gamma, p.c0, p.alpha, p.beta,
                ga, gx, gv, grho)
-    _density_bwd(x, m, kind, pi, pj, p.h, grho, gx)
-    return gx, gv
+    if ghosts is not None:
+        # ghost densities are copies of their sources' (their own sums are discarded)
+        _scatter_add(grho[:n], src, grho[n:])
+        grho[n:] = 0.0
+    _density_bwd(X, M, K, pi, pj, p.h, grho, gx)
+    if ghosts is None:
+        return gx, gv
+    gx_in = gx[:n].copy()
+    gv_in = gv[:n].copy()
+    _scatter_add(gx_in, src, gx[n:] * flip)
+    _scatter_add(gv_in, src, gv[n:] * flip)
+    return gx_in, gv_in
 
 
 def _cotangent(name, g, n):
@@ -274,22 +445,23 @@ def _cotangent(name, g, n):
     return g
 
 
-def step_vjp(x, v, m, kind, p: SPHParams, dt, gx_out, gv_out, pairs=None, external=None):
+def step_vjp(x, v, m, kind, p: SPHParams, dt, gx_out, gv_out, pairs=None, external=None, ghosts=None):
     """Vector-Jacobian product of one substep ``(x1, v1) = step(x, v, ...)``.
 
     Parameters
     ----------
     x (n,3) m, v (n,3) m/s, m (n,) kg, kind (n,) int8, p, dt (s), external (n,3) m/s^2 or
-    None: as for :func:`featherfall.sph.step.step` (open space only).
+    None: as for :func:`featherfall.sph.step.step` (open space or walls).
     gx_out (n,3), gv_out (n,3): cotangents of x1 and v1.
-    pairs : the pair list held fixed (default: built from ``x`` like the forward step).
+    pairs : the pair list held fixed (default: built from ``x`` like the forward step; with
+    walls it indexes real particles then ghosts). ghosts : with walls, the ghost list held
+    fixed, ``(src, flip, b)`` as from :func:`wall_ghosts` (default: built from ``x``).
 
     Returns
     -------
     gx_in = (dx1/dx)^T gx_out + (dv1/dx)^T gv_out, gv_in = (dx1/dv)^T gx_out + (dv1/dv)^T gv_out,
-    each (n,3). Raises NotImplementedError when ``p.box`` is set.
+    each (n,3). Wall fix-ups after the drift are differentiated on the branch taken.
     """
-    _no_walls(p)
     dt = float(dt)
     if not np.isfinite(dt) or dt <= 0:
         raise ValueError(f"dt must be a finite positive time in seconds, got {dt!r}")
@@ -297,34 +469,37 @@ def step_vjp(x, v, m, kind, p: SPHParams, dt, gx_out, gv_out, pairs=None, extern
     n = x.shape[0]
     gx_out = _cotangent("gx_out", gx_out, n)
     gv_out = _cotangent("gv_out", gv_out, n)
-    return _step_vjp(x, v, m, kind, p, dt, _pairs(x, p, pairs), external, gx_out, gv_out)
+    ghosts = _ghosts_arg(x, p, ghosts)
+    X = _augment(x, v, m, kind, ghosts)[0]
+    return _step_vjp(x, v, m, kind, p, dt, _pairs(X, n, p, pairs), external, gx_out, gv_out, ghosts)
 
 
 def frame_trajectory(x, v, m, kind, p: SPHParams, external=None):
-    """Forward frame step (as :func:`featherfall.sph.step.frame_step`, open space) keeping
-    every substep's input state and pair list: returns ``(x1, v1, states)`` with
-    ``states[k] = (x_k, v_k, pairs_k)``."""
-    _no_walls(p)
+    """Forward frame step (as :func:`featherfall.sph.step.frame_step`) keeping every
+    substep's input state, pair list and ghost list: returns ``(x1, v1, states)`` with
+    ``states[k] = (x_k, v_k, pairs_k, ghosts_k)`` (``ghosts_k`` None in open space)."""
     x, v, m, kind, external = _check(x, v, m, kind, external)
+    n = x.shape[0]
     dt = p.dt_frame / p.substeps
     states = []
     for _ in range(p.substeps):
-        pairs = neighbour_pairs(x, p.support)
-        states.append((x, v, pairs))
-        x, v, _ = _forward(x, v, m, kind, p, dt, pairs, external)
+        ghosts = wall_ghosts(x, p)
+        X = _augment(x, v, m, kind, ghosts)[0]
+        pairs = neighbour_pairs(X, p.support, n_query=n)
+        states.append((x, v, pairs, ghosts))
+        x, v = _forward(x, v, m, kind, p, dt, pairs, external, ghosts)
     return x, v, states
 
 
 def frame_step_vjp(x, v, m, kind, p: SPHParams, gx_out, gv_out, external=None, states=None):
     """Vector-Jacobian product of :func:`featherfall.sph.step.frame_step` (``p.substeps``
-    substeps of ``p.dt_frame / p.substeps``; open space only).
+    substeps of ``p.dt_frame / p.substeps``; open space or walls).
 
     Runs the forward pass storing each substep's state (or reuses ``states`` from
     :func:`frame_trajectory` for the same inputs), then applies :func:`step_vjp` backwards
-    from the last substep to the first. Each substep's pair list is the one its forward
-    pass used, held fixed. Returns ``(gx_in, gv_in)``, each (n,3).
+    from the last substep to the first. Each substep's pair and ghost lists are the ones
+    its forward pass used, held fixed. Returns ``(gx_in, gv_in)``, each (n,3).
     """
-    _no_walls(p)
     x, v, m, kind, external = _check(x, v, m, kind, external)
     n = x.shape[0]
     gx = _cotangent("gx_out", gx_out, n)
@@ -334,6 +509,10 @@ def frame_step_vjp(x, v, m, kind, p: SPHParams, gx_out, gv_out, external=None, s
     if len(states) != p.substeps:
         raise ValueError(f"states holds {len(states)} substeps, p.substeps is {p.substeps}")
     dt = p.dt_frame / p.substeps
-    for xk, vk, pk in reversed(states):
-        gx, gv = _step_vjp(xk, vk, m, kind, p, dt, pk, external, gx, gv)
+    for st in reversed(states):
+        xk, vk, pk = st[:3]
+        gk = st[3] if len(st) > 3 else None
+        if p.box is not None and gk is None:
+            gk = wall_ghosts(xk, p)
+        gx, gv = _step_vjp(xk, vk, m, kind, p, dt, pk, external, gx, gv, gk)
     return gx, gv

@@ -1,0 +1,127 @@
+"""`featherfall optimize`: scene + plan in, ``optimized.npz`` and the report's ``optimization``
+section out, with checkpoints, resume and a clean Ctrl-C (§5).
+
+``DIR/optimized.npz`` has the layout of ``plan.npz`` (object centres of mass, their SPH
+velocities, identity orientations, the plan's annotations).  A checkpoint
+(``DIR/optimize.checkpoint.npz``: all particle states, the outer pass, a digest of the inputs)
+is written atomically every ``checkpoint_seconds`` and at the end of each outer pass; a rerun
+with the same inputs resumes from it, and a finished run removes it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import resource
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from ..planning.plan import PLAN_FORMAT_VERSION, velocities_of
+from ..planning.report import constraint_tolerance, measure_constraints
+from ..scene import Scene
+from .coherence import group_coherence
+from .problem import OptimisationProblem
+from .solver import OptimiseOptions, OptimiseResult, optimise
+
+CHECKPOINT = "optimize.checkpoint.npz"
+
+
+def _digest(scene: Scene, plan_path: Path, opts: OptimiseOptions, extra: dict) -> str:
+    h = hashlib.sha256()
+    h.update(json.dumps(scene.to_dict(), sort_keys=True, default=str).encode())
+    h.update(Path(plan_path).read_bytes())
+    h.update(json.dumps({**asdict(opts), **extra}, sort_keys=True).encode())
+    return h.hexdigest()[:16]
+
+
+def _atomic_savez(path: Path, **arrays) -> None:
+    tmp = path.with_name("." + path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    os.replace(tmp, path)
+
+
+def _object_states(problem: OptimisationProblem, X: np.ndarray, V: np.ndarray):
+    c = problem.centres(X)
+    v = problem.centres(V)
+    return c, v
+
+
+def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, opts: OptimiseOptions | None = None,
+                     *, gas_spacing: float | None = 4.0 / 14, particles_per_object: int = 5,
+                     checkpoint_seconds: float = 120.0, progress=None) -> dict:
+    """Optimise and write DIR/optimized.npz and DIR/report.json → optimization.  Returns the section."""
+    opts = opts or OptimiseOptions()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    problem = OptimisationProblem.from_plan(scene, plan_path, gas_spacing=gas_spacing,
+                                            particles_per_object=particles_per_object)
+    digest = _digest(scene, Path(plan_path), opts, {"gas_spacing": gas_spacing, "ppo": particles_per_object})
+    ck = out / CHECKPOINT
+    start, start_outer, resumed = None, 0, False
+    if ck.exists():
+        try:
+            with np.load(ck, allow_pickle=False) as z:
+                if str(z["digest"]) == digest:
+                    start, start_outer, resumed = (z["X"], z["V"]), int(z["outer"]), True
+        except (OSError, ValueError, KeyError):
+            pass
+    last = {"t": time.perf_counter()}
+
+    def on_iterate(X, V, outer):
+        if time.perf_counter() - last["t"] >= checkpoint_seconds:
+            _atomic_savez(ck, X=X, V=V, outer=np.int64(outer), digest=np.array(digest))
+            last["t"] = time.perf_counter()
+
+    c0, v0 = _object_states(problem, problem.X0, problem.V0)
+    before = group_coherence(c0, velocities_of(c0, scene.fps))
+    res: OptimiseResult = optimise(problem, opts, progress=progress, start=start, start_outer=start_outer,
+                                   on_iterate=on_iterate)
+    centres, cvel = _object_states(problem, res.X, res.V)
+    q = np.zeros(centres.shape[:2] + (4,))
+    q[..., 0] = 1.0
+    _atomic_savez(out / "optimized.npz", format_version=np.int64(PLAN_FORMAT_VERSION),
+                  names=np.array(problem.names, dtype=str), fps=np.float64(scene.fps), positions=centres,
+                  velocities=cvel, orientations=q, annotations=problem.annotations.astype(np.int8))
+    if res.interrupted:
+        _atomic_savez(ck, X=res.X, V=res.V, outer=np.int64(min(opts.outer - 1, start_outer)),
+                      digest=np.array(digest))
+    else:
+        ck.unlink(missing_ok=True)
+    cons = measure_constraints(scene, problem.names, centres, cvel)
+    section = {
+        "iterations": res.iterations,
+        "cost": res.cost,
+        "terms": res.terms,
+        "constraints": cons,
+        "max_constraint_error": max((c["error"] - c["radius"] for c in cons), default=0.0),
+        "constraint_tolerance": constraint_tolerance(scene),
+        "vortices": [{"centre": v.centre.tolist(), "orientation": v.axis.tolist(), "strength": v.strength,
+                      "t0": v.t0, "duration": v.duration, "radius": v.core_radius} for v in res.vortices],
+        "coherence_before": before,
+        "coherence_after": group_coherence(centres, velocities_of(centres, scene.fps)),
+        "seconds": time.perf_counter() - t0,
+        "peak_memory_bytes": int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024,
+        "method": opts.method,
+        "particles": {"gas": problem.n_gas, "objects": int(len(problem.m) - problem.n_gas)},
+        "interrupted": res.interrupted,
+        "resumed": resumed,
+        "moved_from_plan_m": float(np.max(np.linalg.norm(centres - problem.planned, axis=2))),
+    }
+    rep = out / "report.json"
+    data = {}
+    if rep.exists():
+        try:
+            data = json.loads(rep.read_text())
+        except (OSError, json.JSONDecodeError):
+            data = {}
+    data["optimization"] = section
+    tmp = out / ".report.json.tmp"
+    tmp.write_text(json.dumps(data, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
+    os.replace(tmp, rep)
+    return section
