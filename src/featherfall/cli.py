@@ -236,6 +236,12 @@ def optimize_cmd(
         _fail(str(exc))
     if out.exists() and not out.is_dir():
         _fail(f"--out {out}: exists and is not a folder")
+    from .planning import read_plan
+
+    try:
+        read_plan(plan, sc)  # refuse a plan of another scene before any work or display starts
+    except PlanFileError as exc:
+        _fail(str(exc))
     try:
         with _RichProgress() as prog:
             prog.start(outer * iterations + 1, "optimisation iterations")
@@ -247,7 +253,8 @@ def optimize_cmd(
                              f"{info['constraint_error']:.2e}")
 
             sec = run_optimisation(sc, plan, out, opts, gas_spacing=gas_spacing,
-                                   particles_per_object=particles_per_object, progress=show)
+                                   particles_per_object=particles_per_object, progress=show,
+                                   message=prog.message)
     except PlanFileError as exc:
         _fail(str(exc))
     state = "interrupted (best iterate written; rerun to resume)" if sec["interrupted"] else "done"

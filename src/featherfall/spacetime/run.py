@@ -53,7 +53,7 @@ def _object_states(problem: OptimisationProblem, X: np.ndarray, V: np.ndarray):
 
 def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, opts: OptimiseOptions | None = None,
                      *, gas_spacing: float | None = 4.0 / 14, particles_per_object: int = 5,
-                     checkpoint_seconds: float = 120.0, progress=None) -> dict:
+                     checkpoint_seconds: float = 120.0, progress=None, message=None) -> dict:
     """Optimise and write DIR/optimized.npz and DIR/report.json → optimization.  Returns the section."""
     opts = opts or OptimiseOptions()
     out = Path(out_dir)
@@ -69,6 +69,8 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
             with np.load(ck, allow_pickle=False) as z:
                 if str(z["digest"]) == digest:
                     start, start_outer, resumed = (z["X"], z["V"]), int(z["outer"]), True
+                    if message:
+                        message(f"resuming from {ck} (outer pass {start_outer + 1})")
         except (OSError, ValueError, KeyError):
             pass
     last = {"t": time.perf_counter()}
@@ -89,8 +91,7 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
                   names=np.array(problem.names, dtype=str), fps=np.float64(scene.fps), positions=centres,
                   velocities=cvel, orientations=q, annotations=problem.annotations.astype(np.int8))
     if res.interrupted:
-        _atomic_savez(ck, X=res.X, V=res.V, outer=np.int64(min(opts.outer - 1, start_outer)),
-                      digest=np.array(digest))
+        _atomic_savez(ck, X=res.X, V=res.V, outer=np.int64(res.outer_reached), digest=np.array(digest))
     else:
         ck.unlink(missing_ok=True)
     cons = measure_constraints(scene, problem.names, centres, cvel)

@@ -67,6 +67,7 @@ class OptimiseResult:
     seconds: float
     iterations: int
     interrupted: bool = False
+    outer_reached: int = 0  # the outer pass running when the optimisation ended
     notes: list[str] = field(default_factory=list)
 
 
@@ -284,4 +285,5 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         interrupted = True
         X, V = state.get("X", X), state.get("V", V)
     X, V = hard.project(X, V)
-    return OptimiseResult(X, V, cost, terms, cerr, vortices, time.perf_counter() - t0, state["n"], interrupted)
+    return OptimiseResult(X, V, cost, terms, cerr, vortices, time.perf_counter() - t0, state["n"], interrupted,
+                          state["outer"])

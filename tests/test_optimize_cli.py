@@ -1,0 +1,94 @@
+"""`featherfall optimize`: outputs, report keys, mismatched plans, Ctrl-C and resume."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+
+from test_solver import SMALL
+
+KEYS = {"iterations", "cost", "terms", "constraints", "max_constraint_error", "vortices", "coherence_before",
+        "coherence_after", "seconds", "peak_memory_bytes"}
+
+
+@pytest.fixture(scope="module")
+def planned(tmp_path_factory):
+    d = tmp_path_factory.mktemp("opt")
+    scene = d / "small.toml"
+    scene.write_text(SMALL)
+    r = run_cli("plan", scene, "--out", d, "--no-picture")
+    assert r.returncode == 0, r.stderr
+    return scene, d
+
+
+def test_optimize_writes_the_plan_layout_and_the_report(planned, tmp_path):
+    scene, d = planned
+    out = tmp_path / "o"
+    r = run_cli("optimize", scene, "--plan", d / "plan.npz", "--out", out, "--gas-spacing", "1.0",
+                "--particles-per-object", "3", "--outer", "2", "--iterations", "3")
+    assert r.returncode == 0, r.stderr
+    with np.load(out / "optimized.npz", allow_pickle=False) as z, np.load(d / "plan.npz") as p:
+        for k in ("names", "fps", "positions", "velocities", "orientations", "annotations"):
+            assert z[k].shape == p[k].shape and z[k].dtype == p[k].dtype, k
+    sec = json.loads((out / "report.json").read_text())["optimization"]
+    assert KEYS <= set(sec)
+    assert len(sec["cost"]) == len(sec["terms"]) == sec["iterations"]
+    assert sec["cost"][-1] <= sec["cost"][0]
+    assert all(c["satisfied"] for c in sec["constraints"])
+    assert not (out / "optimize.checkpoint.npz").exists()
+
+
+def test_a_plan_of_another_scene_is_refused(planned, tmp_path):
+    scene, d = planned
+    other = tmp_path / "other.toml"
+    other.write_text(SMALL.replace('name = "b"', 'name = "c"').replace('object = "b"', 'object = "c"'))
+    r = run_cli("optimize", other, "--plan", d / "plan.npz", "--out", tmp_path / "o")
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "plan.npz" in lines[0] and "not in the scene" in lines[0]
+
+
+def test_ctrl_c_writes_the_best_iterate_and_a_rerun_resumes(planned, tmp_path):
+    scene, d = planned
+    out = tmp_path / "o"
+    cmd = [sys.executable, "-m", "featherfall.cli", "optimize", str(scene), "--plan", str(d / "plan.npz"),
+           "--out", str(out), "--gas-spacing", "1.0", "--particles-per-object", "3", "--outer", "3",
+           "--iterations", "200"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    seen = ""
+    while time.time() < deadline and "iteration 3:" not in seen:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        seen += line
+    proc.send_signal(signal.SIGINT)
+    stdout, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stdout
+    assert "interrupted" in stdout
+    assert (out / "optimized.npz").exists() and (out / "optimize.checkpoint.npz").exists()
+    sec = json.loads((out / "report.json").read_text())["optimization"]
+    assert sec["interrupted"] and all(c["satisfied"] for c in sec["constraints"])
+    # the same command again resumes from the checkpoint (interrupt it once it says so)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = ""
+    while time.time() < deadline + 120 and "resuming from" not in seen:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        seen += line
+    assert "resuming from" in seen
+    while time.time() < deadline + 120 and "iteration" not in seen.split("resuming from")[1]:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        seen += line
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    assert json.loads((out / "report.json").read_text())["optimization"]["resumed"] is True
