@@ -12,6 +12,7 @@ CASES = [
     [sys.executable, str(HERE / "gas_step.py"), "--res", "64", "--steps", "20"],
     [sys.executable, str(HERE / "tree_search.py")],
     [sys.executable, str(HERE / "sph_step.py")],
+    [sys.executable, str(HERE / "optimize_eval.py"), "--frames", "10"],
     [sys.executable, str(HERE / "plan_scenes.py")],
     [sys.executable, str(HERE / "build_db.py"), "--preset", "tiny", "--workers", "2", "--reference-workers", "0"],
     [sys.executable, str(HERE / "build_db.py"), "--preset", "default", "--workers", "2"],
