@@ -92,3 +92,29 @@ def test_ctrl_c_writes_the_best_iterate_and_a_rerun_resumes(planned, tmp_path):
     proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=120)
     assert json.loads((out / "report.json").read_text())["optimization"]["resumed"] is True
+
+
+def test_constraints_no_motion_can_meet_are_reported_by_name(tmp_path):
+    text = SMALL.replace('''[[constraint]]
+object = "a"
+frame = 23
+position = [1.6, 2.5, 1.7]''', '''[[constraint]]
+object = "a"
+frame = 22
+position = [1.6, 2.5, 1.7]
+[[constraint]]
+object = "a"
+frame = 23
+position = [3.6, 2.5, 3.6]''')
+    scene = tmp_path / "jump.toml"
+    scene.write_text(text)
+    r = run_cli("plan", scene, "--out", tmp_path, "--no-picture")
+    assert r.returncode in (0, 2), r.stderr  # planning may fail to honour the jump; it still writes
+    r = run_cli("optimize", scene, "--plan", tmp_path / "plan.npz", "--out", tmp_path, "--gas-spacing", "1.0",
+                "--particles-per-object", "3", "--outer", "1", "--iterations", "2")
+    assert r.returncode == 0, r.stderr
+    assert "constraint[0]" in r.stderr and "constraint[1]" in r.stderr and "no physical motion" in r.stderr
+    sec = json.loads((tmp_path / "report.json").read_text())["optimization"]
+    bad = sec["infeasible_constraints"]
+    assert len(bad) == 1 and bad[0]["object"] == "a" and bad[0]["frames"] == [22, 23]
+    assert all(c["satisfied"] for c in sec["constraints"])  # the best compromise still meets them

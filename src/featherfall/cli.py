@@ -257,6 +257,11 @@ def optimize_cmd(
                                    message=prog.message)
     except PlanFileError as exc:
         _fail(str(exc))
+    for bad in sec["infeasible_constraints"]:
+        typer.echo(f"warning: {scene}: object {bad['object']!r}: {bad['constraints'][0]} and {bad['constraints'][1]} "
+                   f"(frames {bad['frames'][0]}-{bad['frames'][1]}) need {bad['required_speed']:.1f} m/s, more than "
+                   f"{bad['v_max']:g} m/s: met exactly, but no physical motion can; best compromise written",
+                   err=True)
     state = "interrupted (best iterate written; rerun to resume)" if sec["interrupted"] else "done"
     typer.echo(f"wrote {out / 'optimized.npz'}: {state}; E {sec['cost'][0]:.6g} -> {sec['cost'][-1]:.6g} in "
                f"{sec['iterations']} iterations, max constraint error {sec['max_constraint_error']:.2e}, "

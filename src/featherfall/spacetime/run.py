@@ -51,6 +51,25 @@ def _object_states(problem: OptimisationProblem, X: np.ndarray, V: np.ndarray):
     return c, v
 
 
+def infeasible_pairs(scene: Scene, v_max: float) -> list[dict]:
+    """Pairs of exact position constraints of one object that no motion slower than ``v_max`` can
+    meet: |Δx| / Δt > v_max between consecutive constrained frames.  The optimisation still meets
+    both (the hard constraints win) and reports the pair as a best compromise."""
+    out = []
+    for name in scene.object_names:
+        pts = sorted((c.frame, c) for c in scene.constraints_for(name) if c.kind == "position")
+        for (fa, a), (fb, b) in zip(pts, pts[1:]):
+            if fb <= fa:
+                continue
+            gap = float(np.linalg.norm(np.asarray(b.target) - np.asarray(a.target))) - a.radius - b.radius
+            speed = gap * scene.fps / (fb - fa)
+            if speed > v_max:
+                out.append({"object": name, "frames": [int(fa), int(fb)],
+                            "constraints": [a.source or "start", b.source or "start"],
+                            "required_speed": speed, "v_max": v_max})
+    return out
+
+
 def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, opts: OptimiseOptions | None = None,
                      *, gas_spacing: float | None = 4.0 / 14, particles_per_object: int = 5,
                      checkpoint_seconds: float = 120.0, progress=None, message=None) -> dict:
@@ -113,6 +132,7 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
         "interrupted": res.interrupted,
         "resumed": resumed,
         "moved_from_plan_m": float(np.max(np.linalg.norm(centres - problem.planned, axis=2))),
+        "infeasible_constraints": infeasible_pairs(scene, problem.params.v_max),
     }
     rep = out / "report.json"
     data = {}
