@@ -13,6 +13,26 @@ def run_cli(*args, timeout=600, **kw):
                           text=True, timeout=timeout, **kw)
 
 
+def constraint(obj, frame, position=None, velocity=None, radius=None):
+    """One [[constraint]] table of a scene, as TOML text."""
+    lines = ["[[constraint]]", f"object = '{obj}'", f"frame = {frame}"]
+    if position is not None:
+        lines.append(f"position = {[float(c) for c in position]}")
+    if velocity is not None:
+        lines.append(f"velocity = {[float(c) for c in velocity]}")
+    if radius is not None:
+        lines.append(f"radius = {float(radius)}")
+    return "\n".join(lines) + "\n"
+
+
+def feather_scene(name, frames, starts, constraints="", obstacles="", seed=1):
+    """TOML text of a feather scene in the 4 m cube: ``starts`` maps object name -> start position."""
+    objs = "".join(f"[[object]]\nname = '{n}'\nmodel = 'feather'\nmass = 0.003\nsize = 0.2\n"
+                   f"start = {{ frame = 0, position = {[float(c) for c in p]} }}\n" for n, p in starts.items())
+    return (f"[scene]\nname = '{name}'\nframes = {frames}\ndomain = [[0, 0, 0], [4, 4, 4]]\nseed = {seed}\n"
+            + objs + constraints + obstacles)
+
+
 @pytest.fixture(scope="session")
 def tiny_db(tmp_path_factory):
     """A tiny database built once per test session, in process."""

@@ -6,6 +6,8 @@ import pytest
 from featherfall.scene import parse_scene
 from featherfall.spacetime.constraints import Ball, ConstraintSet, PathInfluence
 
+from conftest import constraint, feather_scene
+
 
 def setup(rng, frames=5, clusters=((0, 1, 2), (3, 4, 5, 6))):
     n = 8  # particle 7 is gas
@@ -82,28 +84,10 @@ def test_masked_gradient_keeps_exact_centres_fixed():
 
 
 def test_from_scene_and_path_influence():
-    scene = parse_scene("""
-[scene]
-name = "c"
-frames = 20
-domain = [[0, 0, 0], [4, 4, 4]]
-[[object]]
-name = "a"
-model = "feather"
-mass = 0.003
-size = 0.2
-start = { frame = 0, position = [1.0, 3.0, 1.0] }
-[[constraint]]
-object = "a"
-frame = 19
-position = [2.0, 1.0, 2.0]
-radius = 0.1
-[[path]]
-object = "a"
-frames = [5, 7]
-points = [[1.2, 2.8, 1.0], [1.3, 2.7, 1.0], [1.4, 2.6, 1.0]]
-radius = 0.05
-""")
+    path = "[[path]]\nobject = 'a'\nframes = [5, 7]\npoints = [[1.2, 2.8, 1.0], [1.3, 2.7, 1.0], [1.4, 2.6, 1.0]]\n" \
+           "radius = 0.05\n"
+    scene = parse_scene(feather_scene("c", 20, {"a": (1.0, 3.0, 1.0)},
+                                      constraint("a", 19, position=(2.0, 1.0, 2.0), radius=0.1) + path))
     cs = ConstraintSet.from_scene(scene, [np.array([0, 1, 2])], np.ones(3))
     kinds = sorted((b.frame, b.kind, b.radius) for b in cs.balls)
     assert kinds == [(0, "position", 0.0), (5, "position", 0.05), (6, "position", 0.05), (7, "position", 0.05),

@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from conftest import constraint, feather_scene, run_cli
 
-from test_solver import SMALL
+from test_solver import SMALL, SMALL_B, SMALL_STARTS
 
 KEYS = {"iterations", "cost", "terms", "constraints", "max_constraint_error", "vortices", "coherence_before",
         "coherence_after", "seconds", "peak_memory_bytes"}
@@ -47,7 +47,7 @@ def test_optimize_writes_the_plan_layout_and_the_report(planned, tmp_path):
 def test_a_plan_of_another_scene_is_refused(planned, tmp_path):
     scene, d = planned
     other = tmp_path / "other.toml"
-    other.write_text(SMALL.replace('name = "b"', 'name = "c"').replace('object = "b"', 'object = "c"'))
+    other.write_text(SMALL.replace("name = 'b'", "name = 'c'").replace("object = 'b'", "object = 'c'"))
     r = run_cli("optimize", other, "--plan", d / "plan.npz", "--out", tmp_path / "o")
     assert r.returncode == 2
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
@@ -95,17 +95,8 @@ def test_ctrl_c_writes_the_best_iterate_and_a_rerun_resumes(planned, tmp_path):
 
 
 def test_constraints_no_motion_can_meet_are_reported_by_name(tmp_path):
-    text = SMALL.replace('''[[constraint]]
-object = "a"
-frame = 23
-position = [1.6, 2.5, 1.7]''', '''[[constraint]]
-object = "a"
-frame = 22
-position = [1.6, 2.5, 1.7]
-[[constraint]]
-object = "a"
-frame = 23
-position = [3.6, 2.5, 3.6]''')
+    text = feather_scene("jump", 24, SMALL_STARTS, constraint("a", 22, position=(1.6, 2.5, 1.7))
+                         + constraint("a", 23, position=(3.6, 2.5, 3.6)) + SMALL_B, seed=4)
     scene = tmp_path / "jump.toml"
     scene.write_text(text)
     r = run_cli("plan", scene, "--out", tmp_path, "--no-picture")

@@ -10,17 +10,9 @@ from featherfall.planning import plan_scene, write_plan
 from featherfall.planning.report import constraint_tolerance
 from featherfall.scene import load_scene, parse_scene
 
-from conftest import ROOT, run_cli
+from conftest import ROOT, feather_scene, run_cli
 
 SCENES = ROOT / "scenes"
-
-
-def feather_scene(name, frames, starts, constraints="", obstacles="", seed=1):
-    """TOML text of a feather scene in the 4 m cube: ``starts`` maps object name -> start position."""
-    objs = "".join(f"[[object]]\nname = '{n}'\nmodel = 'feather'\nmass = 0.003\nsize = 0.2\n"
-                   f"start = {{ frame = 0, position = {list(p)} }}\n" for n, p in starts.items())
-    return (f"[scene]\nname = '{name}'\nframes = {frames}\ndomain = [[0, 0, 0], [4, 4, 4]]\nseed = {seed}\n"
-            + objs + constraints + obstacles)
 
 
 def dense(path, k=8):

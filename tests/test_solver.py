@@ -11,6 +11,8 @@ from featherfall.sph import SPHParams, frame_step, make_object_cluster
 from featherfall.spacetime.problem import OptimisationProblem
 from featherfall.spacetime.solver import OptimiseOptions, optimise
 
+from conftest import constraint, feather_scene
+
 FRAMES = 20
 
 
@@ -25,22 +27,7 @@ def free_fall_scene_and_plan(tmp_path):
         vels.append(v.mean(0))
     centres, vels = np.array(centres), np.array(vels)
     end = centres[-1]
-    scene = parse_scene(f"""
-[scene]
-name = "fall"
-frames = {FRAMES}
-domain = [[0, 0, 0], [4, 4, 4]]
-[[object]]
-name = "a"
-model = "feather"
-mass = 0.003
-size = 0.2
-start = {{ frame = 0, position = [2.0, 3.5, 2.0] }}
-[[constraint]]
-object = "a"
-frame = {FRAMES - 1}
-position = [{float(end[0])!r}, {float(end[1])!r}, {float(end[2])!r}]
-""")
+    scene = parse_scene(feather_scene("fall", FRAMES, {"a": (2.0, 3.5, 2.0)}, constraint("a", FRAMES - 1, position=end)))
     q = np.zeros((FRAMES, 1, 4))
     q[..., 0] = 1
     plan = Plan(["a"], 30.0, centres[:, None], vels[:, None], q, np.zeros((FRAMES, 1), np.int8), {})
@@ -58,39 +45,10 @@ def test_a_free_fall_that_meets_its_constraints_is_left_where_it_is(tmp_path, me
     np.testing.assert_allclose(res.V, prob.V0, atol=1e-12)
 
 
-SMALL = """
-[scene]
-name = "small"
-frames = 24
-domain = [[0, 0, 0], [4, 4, 4]]
-seed = 4
-[[object]]
-name = "a"
-model = "feather"
-mass = 0.003
-size = 0.2
-start = { frame = 0, position = [1.5, 3.0, 1.5] }
-[[object]]
-name = "b"
-model = "feather"
-mass = 0.003
-size = 0.2
-start = { frame = 0, position = [2.5, 3.0, 2.5] }
-[[constraint]]
-object = "a"
-frame = 23
-position = [1.6, 2.5, 1.7]
-[[constraint]]
-object = "b"
-frame = 23
-position = [2.4, 2.4, 2.6]
-radius = 0.05
-[[constraint]]
-object = "b"
-frame = 12
-velocity = [0.0, -0.5, 0.0]
-radius = 0.2
-"""
+SMALL_STARTS = {"a": (1.5, 3.0, 1.5), "b": (2.5, 3.0, 2.5)}
+SMALL_B = (constraint("b", 23, position=(2.4, 2.4, 2.6), radius=0.05)
+           + constraint("b", 12, velocity=(0.0, -0.5, 0.0), radius=0.2))
+SMALL = feather_scene("small", 24, SMALL_STARTS, constraint("a", 23, position=(1.6, 2.5, 1.7)) + SMALL_B, seed=4)
 
 
 @pytest.mark.parametrize("method", ["pgd", "lbfgs"])

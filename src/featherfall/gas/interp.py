@@ -27,24 +27,23 @@ def _axis(f, n):
 
 
 @njit(inline="always", **_JIT)
-def interp_flat(qf, n0, n1, n2, fx, fy, fz):
-    """Trilinear value at fractional indices (fx, fy, fz) of a C-ordered (n0, n1, n2) array
-    given flat as ``qf``.  Indices are clamped: values extend as constants past the edges."""
+def _stencil(qf, n0, n1, n2, fx, fy, fz):
+    """The 8 trilinear stencil values at fractional indices (fx, fy, fz) of a C-ordered
+    (n0, n1, n2) array given flat as ``qf``, and the weights (tx, ty, tz).  Indices are
+    clamped: values extend as constants past the edges."""
     i0, di, tx = _axis(fx, n0)
     j0, dj, ty = _axis(fy, n1)
     k0, dk, tz = _axis(fz, n2)
     b = (i0 * n1 + j0) * n2 + k0
     oi = di * n1 * n2
     oj = dj * n2
-    a000 = qf[b]
-    a100 = qf[b + oi]
-    a010 = qf[b + oj]
-    a110 = qf[b + oi + oj]
-    b += dk
-    a001 = qf[b]
-    a101 = qf[b + oi]
-    a011 = qf[b + oj]
-    a111 = qf[b + oi + oj]
+    c = b + dk
+    return (qf[b], qf[b + oi], qf[b + oj], qf[b + oi + oj],
+            qf[c], qf[c + oi], qf[c + oj], qf[c + oi + oj], tx, ty, tz)
+
+
+@njit(inline="always", **_JIT)
+def _lerp3(a000, a100, a010, a110, a001, a101, a011, a111, tx, ty, tz):
     c00 = a000 + tx * (a100 - a000)
     c10 = a010 + tx * (a110 - a010)
     c01 = a001 + tx * (a101 - a001)
@@ -55,32 +54,20 @@ def interp_flat(qf, n0, n1, n2, fx, fy, fz):
 
 
 @njit(inline="always", **_JIT)
+def interp_flat(qf, n0, n1, n2, fx, fy, fz):
+    """Trilinear value at fractional indices (fx, fy, fz) of a C-ordered (n0, n1, n2) array
+    given flat as ``qf``.  Indices are clamped: values extend as constants past the edges."""
+    a000, a100, a010, a110, a001, a101, a011, a111, tx, ty, tz = _stencil(qf, n0, n1, n2, fx, fy, fz)
+    return _lerp3(a000, a100, a010, a110, a001, a101, a011, a111, tx, ty, tz)
+
+
+@njit(inline="always", **_JIT)
 def interp_flat_minmax(qf, n0, n1, n2, fx, fy, fz):
     """Like :func:`interp_flat`, also returning the min and max of the 8 stencil values."""
-    i0, di, tx = _axis(fx, n0)
-    j0, dj, ty = _axis(fy, n1)
-    k0, dk, tz = _axis(fz, n2)
-    b = (i0 * n1 + j0) * n2 + k0
-    oi = di * n1 * n2
-    oj = dj * n2
-    a000 = qf[b]
-    a100 = qf[b + oi]
-    a010 = qf[b + oj]
-    a110 = qf[b + oi + oj]
-    b += dk
-    a001 = qf[b]
-    a101 = qf[b + oi]
-    a011 = qf[b + oj]
-    a111 = qf[b + oi + oj]
-    c00 = a000 + tx * (a100 - a000)
-    c10 = a010 + tx * (a110 - a010)
-    c01 = a001 + tx * (a101 - a001)
-    c11 = a011 + tx * (a111 - a011)
-    c0 = c00 + ty * (c10 - c00)
-    c1 = c01 + ty * (c11 - c01)
+    a000, a100, a010, a110, a001, a101, a011, a111, tx, ty, tz = _stencil(qf, n0, n1, n2, fx, fy, fz)
     lo = min(min(min(a000, a100), min(a010, a110)), min(min(a001, a101), min(a011, a111)))
     hi = max(max(max(a000, a100), max(a010, a110)), max(max(a001, a101), max(a011, a111)))
-    return c0 + tz * (c1 - c0), lo, hi
+    return _lerp3(a000, a100, a010, a110, a001, a101, a011, a111, tx, ty, tz), lo, hi
 
 
 @njit(**_JIT)

@@ -314,28 +314,41 @@ def plan_scene(scene: Scene, db_path: str | Path | None = None, *, workers: int 
     return Plan([p.name for p in plans], float(scene.fps), positions, velocities, orientations, annotations, report)
 
 
+def save_plan_file(path: Path, names, fps: float, positions, velocities, orientations, annotations) -> Path:
+    """Write the ``plan.npz`` layout (also used by later stages' outputs) atomically."""
+    path = Path(path)
+    tmp = path.with_name("." + path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, format_version=np.int64(PLAN_FORMAT_VERSION), names=np.array(names, dtype=str),
+                 fps=np.float64(fps), positions=positions, velocities=velocities, orientations=orientations,
+                 annotations=np.asarray(annotations, np.int8))
+    os.replace(tmp, path)
+    return path
+
+
+def update_report(out_dir: str | Path, updates: dict) -> Path:
+    """Merge ``updates`` into DIR/report.json (each stage owns its keys) and write it atomically."""
+    rep = Path(out_dir) / "report.json"
+    data = {}
+    if rep.exists():
+        try:
+            data = json.loads(rep.read_text())
+        except (OSError, json.JSONDecodeError):
+            data = {}
+    data.update(updates)
+    tmp = rep.with_name(".report.json.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
+    os.replace(tmp, rep)
+    return rep
+
+
 def write_plan(plan: Plan, out_dir: str | Path) -> tuple[Path, Path]:
     """Write DIR/plan.npz and DIR/report.json atomically (temp files, then rename)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    npz, rep = out / "plan.npz", out / "report.json"
-    tmp = out / ".plan.npz.tmp"
-    with open(tmp, "wb") as fh:
-        np.savez(fh, format_version=np.int64(PLAN_FORMAT_VERSION), names=np.array(plan.names, dtype=str),
-                 fps=np.float64(plan.fps), positions=plan.positions, velocities=plan.velocities,
-                 orientations=plan.orientations, annotations=plan.annotations)
-    os.replace(tmp, npz)
-    existing = {}
-    if rep.exists():
-        try:
-            existing = json.loads(rep.read_text())
-        except (OSError, json.JSONDecodeError):
-            existing = {}
-    existing.update(plan.report)
-    tmp = out / ".report.json.tmp"
-    tmp.write_text(json.dumps(existing, indent=2, default=_json_default))
-    os.replace(tmp, rep)
-    return npz, rep
+    npz = save_plan_file(out / "plan.npz", plan.names, plan.fps, plan.positions, plan.velocities,
+                         plan.orientations, plan.annotations)
+    return npz, update_report(out, plan.report)
 
 
 class PlanFileError(ValueError):
@@ -389,4 +402,4 @@ def _json_default(o):
         return o.item()
     if isinstance(o, np.ndarray):
         return o.tolist()
-    raise TypeError(type(o).__name__)
+    return str(o)

@@ -105,15 +105,21 @@ class StylisticRRT:
     def _world(self, rep: int, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         return self.lib.shapes[rep] @ R.T + t
 
+    def _root_placements(self, rng):
+        """At a root every representative at ``root_yaws`` evenly spaced yaws (random offset):
+        reps (k·y,), rotations (k·y, 3, 3), and each rotated segment's last point (k·y, 3)."""
+        k, y = self.lib.k, self.root_yaws
+        reps = np.repeat(np.arange(k), y)
+        R = yaw(rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.tile(np.arange(y), k) / y)
+        return reps, R, np.matmul(R, self._last[reps][:, :, None])[:, :, 0]
+
     def _forward_candidates(self, tree: _Tree, i: int, rng):
         """Placements of every segment that can follow node i: reps, R, t, end positions, end frames."""
         lib, w = self.lib, self.lib.window
         if tree.rep[i] < 0:
-            reps = np.repeat(np.arange(lib.k), self.root_yaws)
-            th = rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.tile(np.arange(self.root_yaws), lib.k) / self.root_yaws
-            R = yaw(th)
+            reps, R, last = self._root_placements(rng)
             t = np.repeat(tree.pos[i][None], len(reps), 0)
-            ends = np.matmul(R, self._last[reps][:, :, None])[:, :, 0] + t
+            ends = last + t
             frames = tree.frame[i] + lib.lengths[reps] - 1
             return reps, R, t, ends, frames
         k = tree.rep[i]
@@ -129,10 +135,8 @@ class StylisticRRT:
         """Placements of every segment that can precede node i (it ends where i's branch starts)."""
         lib, w = self.lib, self.lib.window
         if tree.rep[i] < 0:
-            reps = np.repeat(np.arange(lib.k), self.root_yaws)
-            th = rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.tile(np.arange(self.root_yaws), lib.k) / self.root_yaws
-            R = yaw(th)
-            t = tree.pos[i][None] - np.matmul(R, self._last[reps][:, :, None])[:, :, 0]
+            reps, R, last = self._root_placements(rng)
+            t = tree.pos[i][None] - last
             frames = tree.frame[i] - (lib.lengths[reps] - 1)
             return reps, R, t, t.copy(), frames
         k = tree.rep[i]

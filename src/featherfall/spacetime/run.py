@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..planning.plan import PLAN_FORMAT_VERSION, velocities_of
+from ..planning.plan import save_plan_file, update_report, velocities_of
 from ..planning.report import constraint_tolerance, measure_constraints
 from ..scene import Scene
 from .coherence import group_coherence
@@ -106,9 +106,7 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
     centres, cvel = _object_states(problem, res.X, res.V)
     q = np.zeros(centres.shape[:2] + (4,))
     q[..., 0] = 1.0
-    _atomic_savez(out / "optimized.npz", format_version=np.int64(PLAN_FORMAT_VERSION),
-                  names=np.array(problem.names, dtype=str), fps=np.float64(scene.fps), positions=centres,
-                  velocities=cvel, orientations=q, annotations=problem.annotations.astype(np.int8))
+    save_plan_file(out / "optimized.npz", problem.names, scene.fps, centres, cvel, q, problem.annotations)
     if res.interrupted:
         _atomic_savez(ck, X=res.X, V=res.V, outer=np.int64(res.outer_reached), digest=np.array(digest))
     else:
@@ -134,15 +132,5 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
         "moved_from_plan_m": float(np.max(np.linalg.norm(centres - problem.planned, axis=2))),
         "infeasible_constraints": infeasible_pairs(scene, problem.params.v_max),
     }
-    rep = out / "report.json"
-    data = {}
-    if rep.exists():
-        try:
-            data = json.loads(rep.read_text())
-        except (OSError, json.JSONDecodeError):
-            data = {}
-    data["optimization"] = section
-    tmp = out / ".report.json.tmp"
-    tmp.write_text(json.dumps(data, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
-    os.replace(tmp, rep)
+    update_report(out, {"optimization": section})
     return section
