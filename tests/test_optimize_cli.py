@@ -38,7 +38,7 @@ def test_optimize_writes_the_plan_layout_and_the_report(planned, tmp_path):
             assert z[k].shape == p[k].shape and z[k].dtype == p[k].dtype, k
     sec = json.loads((out / "report.json").read_text())["optimization"]
     assert KEYS <= set(sec)
-    assert len(sec["cost"]) == len(sec["terms"]) == sec["iterations"]
+    assert len(sec["cost"]) == len(sec["terms"]) == sec["iterations"] + len(sec["pass_starts"])
     assert sec["cost"][-1] <= sec["cost"][0]
     assert all(c["satisfied"] for c in sec["constraints"])
     assert not (out / "optimize.checkpoint.npz").exists()

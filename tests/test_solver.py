@@ -8,7 +8,7 @@ from featherfall.planning import plan_scene, write_plan
 from featherfall.planning.plan import Plan
 from featherfall.scene import parse_scene
 from featherfall.sph import SPHParams, frame_step, make_object_cluster
-from featherfall.spacetime.problem import OptimisationProblem
+from featherfall.spacetime.problem import SOUND_MACH, OptimisationProblem
 from featherfall.spacetime.solver import OptimiseOptions, optimise
 
 from conftest import constraint, feather_scene
@@ -17,7 +17,7 @@ FRAMES = 20
 
 
 def free_fall_scene_and_plan(tmp_path):
-    p = SPHParams.for_spacing(4.0 / 14, dt_frame=1 / 30)
+    p = SPHParams.for_spacing(4.0 / 14, mach=SOUND_MACH, dt_frame=1 / 30)  # the problem's own predictor
     c = make_object_cluster((2.0, 3.5, 2.0), 0.2, 0.003, 5, 0)
     x, v = c.x.copy(), np.zeros_like(c.x)
     centres, vels = [x.mean(0)], [v.mean(0)]
@@ -67,3 +67,38 @@ def test_constraints_hold_and_cost_falls_on_a_small_multi_object_scene(tmp_path,
     assert per_pass >= 1
     assert np.all(np.diff(res.cost[1: 1 + min(per_pass, opts.iterations)]) <= 1e-12)
     assert set(res.terms[0]) == {"E_x", "E_v", "E_c"}
+
+
+@pytest.mark.parametrize("failure", ["nan", "blowup"])
+def test_a_sph_blow_up_is_rejected_and_the_run_goes_on_from_the_last_good_iterate(tmp_path, monkeypatch, failure):
+    """Three SPH predictions during the run fail (NaN, or speeds far beyond any flow): those
+    trial steps are rejected, the run goes on, E never rises and the constraints hold."""
+    from featherfall.spacetime import predictor as pred_mod
+
+    scene = parse_scene(SMALL)
+    npz, _ = write_plan(plan_scene(scene), tmp_path)
+    prob = OptimisationProblem.from_plan(scene, npz, gas_spacing=1.0, particles_per_object=3)
+    real = pred_mod.SPHPredictor.__call__
+    calls = {"n": 0}
+
+    def flaky(self, x, v, frame):
+        xt, vt = real(self, x, v, frame)
+        calls["n"] += 1
+        if calls["n"] in (70, 120, 170):  # trial steps after the first full evaluations
+            if failure == "nan":
+                xt[0, 0] = np.nan
+            else:
+                vt *= 1e4
+        return xt, vt
+
+    monkeypatch.setattr(pred_mod.SPHPredictor, "__call__", flaky)
+    res = optimise(prob, OptimiseOptions(outer=2, iterations=4))
+    assert res.rejected_steps >= 1
+    assert np.all(np.isfinite(res.X)) and np.all(np.isfinite(res.V))
+    assert np.all(np.isfinite(res.cost))
+    starts = set(res.pass_starts)
+    within = [res.cost[i + 1] - res.cost[i] for i in range(len(res.cost) - 1) if i + 1 not in starts]
+    assert max(within) <= 1e-9 * res.cost[0]
+    assert res.cost[-1] < res.cost[0]
+    for v in prob.constraints.violations(res.X, res.V):
+        assert v["excess"] <= 4e-6, v

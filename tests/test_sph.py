@@ -199,3 +199,111 @@ def test_bad_input_raises():
         make_object_cluster((0, 0, 0), 0.1, 0.01, 10, 0, shape="cube")
     with pytest.raises(ValueError, match="pair indices"):
         density(g.x, g.m, (np.array([0]), np.array([10**6])), p.h)
+
+
+# ---- object drag (SPHParams.drag): quadratic drag against the Shepard air velocity, with reaction
+
+KD_LEAF = SPHParams.drag_coefficient(1.2)   # 9.81 / 1.2^2 = 6.81 1/m
+
+
+@pytest.mark.parametrize("drag", [(KD_LEAF, 40.0), (25.0,)])
+def test_drag_numba_matches_numpy_reference(drag):
+    # (25,): the second object lies beyond the tuple, so it gets no drag
+    P = _mixed(6)
+    p = SPHParams.for_spacing(0.25, beta=1.0, drag=drag)
+    p0 = SPHParams.for_spacing(0.25, beta=1.0)
+    pairs = neighbour_pairs(P.x, p.support)
+    rho = density(P.x, P.m, pairs, p.h, kind=P.kind)
+    ext = np.random.default_rng(1).normal(size=P.x.shape)
+    a = accelerations(P.x, P.v, P.m, rho, pairs, p, external=ext, kind=P.kind)
+    ar = accelerations_np(P.x, P.v, P.m, rho, pairs, p, external=ext, kind=P.kind)
+    np.testing.assert_allclose(a, ar, rtol=1e-10, atol=1e-10 * np.abs(ar).max())
+    a0 = accelerations(P.x, P.v, P.m, rho, pairs, p0, external=ext, kind=P.kind)
+    diff = np.abs(a - a0).max(axis=1)
+    assert diff[P.kind == 1].min() > 0.5            # the drag acts on object 0 (m/s^2)
+    assert diff[P.kind == 0].max() > 1e-4           # and its reaction on the gas
+    if len(drag) == 1:
+        assert np.all(a[P.kind == 2] == a0[P.kind == 2])
+    # the same with walls, through whole frame steps (ghosts of gas and objects included)
+    pb = SPHParams.for_spacing(0.25, box=((0, 0, 0), (2, 2, 2)), drag=drag)
+    x1, v1 = frame_step(P.x, P.v, P.m, P.kind, pb)
+    x2, v2 = frame_step(P.x, P.v, P.m, P.kind, pb, backend=BACKEND)
+    np.testing.assert_allclose(x1, x2, atol=1e-10)
+    np.testing.assert_allclose(v1, v2, atol=1e-8)
+
+
+def test_drag_off_is_bit_identical():
+    P = _mixed(7)
+    for box in (None, ((0, 0, 0), (2, 2, 2))):
+        ref = frame_step(P.x, P.v, P.m, P.kind, SPHParams.for_spacing(0.25, box=box))
+        for drag in ((), (0.0,), (0.0, 0.0, 3.0)):   # object 2 (kind 3) does not exist
+            got = frame_step(P.x, P.v, P.m, P.kind, SPHParams.for_spacing(0.25, box=box, drag=drag))
+            np.testing.assert_array_equal(got[0], ref[0])
+            np.testing.assert_array_equal(got[1], ref[1])
+
+
+def test_drag_conserves_momentum():
+    P = _mixed(8)
+    p = SPHParams.for_spacing(0.25, gravity=(0, 0, 0), drag=(KD_LEAF, 40.0))
+    pairs = neighbour_pairs(P.x, p.support)
+    rho = density(P.x, P.m, pairs, p.h, kind=P.kind)
+    ma = P.m[:, None] * accelerations(P.x, P.v, P.m, rho, pairs, p, kind=P.kind)
+    assert np.abs(ma.sum(axis=0)).max() < 1e-12 * np.abs(ma).sum()
+    x, v = P.x, P.v
+    mom0 = (P.m[:, None] * v).sum(axis=0)
+    scale = (P.m * np.linalg.norm(v, axis=1)).sum()
+    for _ in range(2):
+        x, v = frame_step(x, v, P.m, P.kind, p)
+    assert np.abs((P.m[:, None] * v).sum(axis=0) - mom0).max() < 1e-12 * scale
+
+
+def test_drag_gives_terminal_speed():
+    """A 2 g, 5-particle leaf released at rest in a closed box of gas at rest reaches about
+    its still-air terminal speed V_t = 1.2 m/s with k_d = g / V_t^2; without the drag term
+    the SPH gas (pressure + artificial viscosity) barely holds it."""
+    s = 0.2
+    box = ((0.0, 0.0, 0.0), (1.6, 3.2, 1.6))
+    g = make_gas_block(*box, s)                          # 8 x 16 x 8 = 1024 gas particles
+    o = make_object_cluster((0.8, 2.8, 0.8), 0.1, 0.002, 5, 0)
+    P = Particles.concat(g, o)
+    obj = P.kind > 0
+    speed = {}
+    for drag in ((KD_LEAF,), ()):
+        # c0 = 10 m/s (mach 0.3 at v_max 3): 7 substeps per frame
+        p = SPHParams.for_spacing(s, v_max=3.0, mach=0.3, box=box, drag=drag)
+        x, v = P.x, P.v
+        for _ in range(45):                              # 1.5 s
+            x, v = frame_step(x, v, P.m, P.kind, p)
+        speed[drag] = -v[obj, 1].mean()
+    # measured: 1.11 m/s with drag (the gas around it is dragged down a little and the SPH
+    # coupling adds some resistance, hence below 1.2), 4.15 m/s without (still accelerating)
+    assert abs(speed[(KD_LEAF,)] - 1.2) < 0.15 * 1.2, speed
+    assert speed[()] > 3.0, speed
+
+
+def test_drag_dt_limit_and_validation():
+    assert SPHParams.drag_coefficient(1.2) == pytest.approx(9.81 / 1.44, rel=1e-15)
+    assert SPHParams.drag_coefficient(0.6, g=9.0) == pytest.approx(25.0, rel=1e-15)
+    base = SPHParams.for_spacing(0.25)
+    p = SPHParams.for_spacing(0.25, drag=(0.0, 500.0))
+    assert p.drag == (0.0, 500.0)
+    kmax = 500.0
+    want = 0.5 / (kmax * (p.v_max + np.sqrt(9.81 / kmax)))
+    assert want < base.dt_limit()                       # the drag limit binds here
+    assert p.dt_limit() == pytest.approx(want, rel=1e-15)
+    assert p.substeps == int(np.ceil(p.dt_frame / want)) > base.substeps
+    assert p.dt_frame / p.substeps <= want
+    # a mild drag does not change the limit (leaf: 0.5 / (6.81 (3 + 1.2)) = 17 ms > CFL)
+    assert SPHParams.for_spacing(0.25, drag=(KD_LEAF,)).dt_limit() == base.dt_limit()
+    # no gravity: V_t,min = 0, the slip is bounded by v_max alone
+    pg = SPHParams.for_spacing(0.25, drag=(kmax,), gravity=(0, 0, 0))
+    assert pg.dt_limit() == pytest.approx(0.5 / (kmax * 3.0), rel=1e-15)
+    with pytest.raises(ValueError, match="substeps"):
+        SPHParams(h=p.h, c0=p.c0, v_max=p.v_max, drag=p.drag, substeps=p.substeps - 1)
+    SPHParams(h=p.h, c0=p.c0, v_max=p.v_max, drag=p.drag, substeps=p.substeps)
+    for bad in ((-1.0,), (float("nan"),), (float("inf"),), 3.0, "ab", (1.0, None)):
+        with pytest.raises(ValueError, match="drag"):
+            SPHParams.for_spacing(0.25, drag=bad)
+    with pytest.raises(ValueError, match="terminal_speed"):
+        SPHParams.drag_coefficient(0.0)
+    assert SPHParams.for_spacing(0.25, drag=[1, np.float32(2.0)]).drag == (1.0, 2.0)

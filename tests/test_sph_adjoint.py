@@ -357,3 +357,85 @@ def test_ghost_appearing_at_the_reach_is_not_felt():
     f1 = step_pairs(x, v, m, kind, p, dt, external=ext, ghosts=(src, flip, b))
     f2 = step_pairs(x, v, m, kind, p, dt, external=ext, ghosts=keep)
     np.testing.assert_allclose(f1[0], f2[0], rtol=0, atol=1e-15)
+
+
+# ---- object drag (SPHParams.drag)
+
+KD = (40.0,)   # strong (V_t = 0.5 m/s) so the drag terms are a sizeable part of the step
+
+
+def _check_drag_blocks(fwd, vjp, x, v, kind, rng, p, n_dirs=1):
+    """Like :func:`_check_blocks`, with drag on, and also on the drag's own share: the
+    difference (drag on) - (drag off) of the finite differences against that of the VJPs,
+    for directions moving only the gas or only the object particles. That share can be small
+    (1e-5 of the O(10) sums, whose central differences carry ~1e-15 / EPS of round-off), so an
+    absolute 2e-9 is allowed on top of the relative 1e-5."""
+    p0 = dataclasses.replace(p, drag=())
+    e = EPS
+    _check_blocks(lambda xx, vv: fwd(p, xx, vv), lambda xx, vv, gx, gv: vjp(p, xx, vv, gx, gv), x, v, rng)
+    n = x.shape[0]
+    gx_r, gv_r = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    zero = np.zeros((n, 3))
+    for gxo, gvo in ((gx_r, zero), (zero, gv_r)):
+        g = {q: vjp(q, x, v, gxo, gvo) for q in (p, p0)}
+        for sel in (kind == 0, kind > 0):
+            for wrt in (0, 1):
+                for _ in range(n_dirs):
+                    d = np.zeros((n, 3))
+                    d[sel] = rng.normal(size=(int(sel.sum()), 3))
+                    fd, an = {}, {}
+                    for q in (p, p0):
+                        if wrt == 0:
+                            a, b = fwd(q, x + e * d, v), fwd(q, x - e * d, v)
+                        else:
+                            a, b = fwd(q, x, v + e * d), fwd(q, x, v - e * d)
+                        fd[q] = (np.sum(gxo * (a[0] - b[0])) + np.sum(gvo * (a[1] - b[1]))) / (2 * e)
+                        an[q] = np.sum(g[q][wrt] * d)
+                    fdd, andd = fd[p] - fd[p0], an[p] - an[p0]
+                    assert abs(andd) > 1e-7, "degenerate drag check"
+                    assert abs(fdd - andd) < 1e-5 * abs(andd) + 2e-9, (wrt, sel.sum(), fdd, andd)
+
+
+@pytest.mark.parametrize("walls", [False, True])
+def test_step_vjp_with_drag_matches_finite_differences(walls):
+    if walls:
+        x, v, m, kind, ext, rng = _boxed(7)
+        p = _box_params(drag=KD)
+    else:
+        x, v, m, kind, ext, rng = _tiny(7)
+        p = SPHParams.for_spacing(S, drag=KD)
+    dt = p.dt_frame / p.substeps
+    gh = wall_ghosts(x, p)
+    X = x if gh is None else np.concatenate([x, x[gh[0]] * gh[1] + gh[2]])
+    pairs = neighbour_pairs(X, p.support, n_query=x.shape[0])
+
+    def fwd(q, xx, vv):
+        return step_pairs(xx, vv, m, kind, q, dt, pairs, ext, ghosts=gh)
+
+    def vjp(q, xx, vv, gx, gv):
+        return step_vjp(xx, vv, m, kind, q, dt, gx, gv, pairs=pairs, external=ext, ghosts=gh)
+
+    _check_drag_blocks(fwd, vjp, x, v, kind, rng, p)
+
+
+@pytest.mark.parametrize("walls", [False, True])
+def test_frame_step_vjp_with_drag_matches_finite_differences(walls):
+    if walls:
+        x, v, m, kind, ext, rng = _boxed(8)
+        p0 = _box_params(drag=KD)
+    else:
+        x, v, m, kind, ext, rng = _tiny(8)
+        p0 = SPHParams.for_spacing(S, drag=KD)
+    p = dataclasses.replace(p0, substeps=3, dt_frame=3 * p0.dt_limit())
+    states = {q: frame_trajectory(x, v, m, kind, q, ext)[2] for q in (p, dataclasses.replace(p, drag=()))}
+
+    def fwd(q, xx, vv):  # the substeps' pair and ghost lists of q's unperturbed pass, held fixed
+        dt = q.dt_frame / q.substeps
+        for _, _, pk, gk in states[q]:
+            xx, vv = step_pairs(xx, vv, m, kind, q, dt, pk, ext, ghosts=gk)
+        return xx, vv
+
+    ref = frame_step(x, v, m, kind, p, external=ext)
+    np.testing.assert_array_equal(fwd(p, x, v)[0], ref[0])
+    _check_drag_blocks(fwd, lambda q, xx, vv, gx, gv: frame_step_vjp(xx, vv, m, kind, q, gx, gv, external=ext),
+                       x, v, kind, rng, p)

@@ -100,3 +100,25 @@ def test_forces_estimated_for_a_swirling_field():
     want = np.stack([swirl(x) for x in X[:-1]])
     err = np.abs(F[1:] - want).max() / np.abs(want).max()
     assert err < 0.35, err
+
+
+def test_bounded_fit_recovers_the_vortex_and_keeps_an_ill_posed_fit_physical():
+    from featherfall.spacetime.vortexfit import fit_bounds
+
+    rng = np.random.default_rng(0)
+    pts, t, f = samples(rng)
+    domain = ((0.0, 0.0, 0.0), (4.0, 4.0, 4.0))
+    fit = fit_vortex(pts, t, f, domain=domain, min_core=0.1)
+    assert fit.relative_residual < 1e-3
+    assert np.linalg.norm(fit.vortex.centre - TRUE.centre) < 1e-2
+    # a uniform upward force along one stretch: no vortex explains it; the fit stays in bounds
+    line = np.stack([np.linspace(1, 3, 40), np.full(40, 2.0), np.full(40, 2.0)], 1)
+    tt = np.linspace(0, 2, 40)
+    up = np.tile([0.0, 9.0, 0.0], (40, 1))
+    fit = fit_vortex(line, tt, up, domain=domain, min_core=0.37)
+    lo, hi = fit_bounds(line, tt, up, domain, 0.37)
+    v = fit.vortex
+    assert np.all(v.centre >= lo[:3] - 1e-9) and np.all(v.centre <= hi[:3] + 1e-9)
+    assert 0.37 - 1e-9 <= v.core_radius <= 2.0 + 1e-9
+    assert abs(v.strength) <= hi[6] + 1e-9
+    assert 0.5 * np.linalg.norm(np.subtract(v.p2, v.p1)) <= np.exp(hi[5]) + 1e-9

@@ -218,7 +218,7 @@ def optimize_cmd(
     method: str = typer.Option("lbfgs", help="lbfgs | pgd"),
     outer: int = typer.Option(3, help="Alternations of vortex fitting and state optimisation."),
     iterations: int = typer.Option(10, help="Iterations per alternation."),
-    window: Optional[int] = typer.Option(None, help="Optimise disjoint windows of this many frames in turn."),
+    window: int = typer.Option(30, help="Optimise disjoint windows of this many frames in turn (0: all at once)."),
     gas_spacing: float = typer.Option(4.0 / 14, help="Gas particle spacing, m (4/14 m: 2744 in a 4 m cube)."),
     particles_per_object: int = typer.Option(5, help="Particles in each object's rigid cluster."),
 ) -> None:
@@ -231,7 +231,7 @@ def optimize_cmd(
 
     try:
         sc = load_scene(scene)
-        opts = OptimiseOptions(method=method, outer=outer, iterations=iterations, window=window)
+        opts = OptimiseOptions(method=method, outer=outer, iterations=iterations, window=window or None)
     except (SceneError, ValueError) as exc:
         _fail(str(exc))
     if out.exists() and not out.is_dir():
@@ -244,7 +244,8 @@ def optimize_cmd(
         _fail(str(exc))
     try:
         with _RichProgress() as prog:
-            prog.start(outer * iterations + 1, "optimisation iterations")
+            windows = -(-sc.frames // window) if window else 1
+            prog.start(outer * (windows * (iterations + 1) + 1), "optimisation steps")
 
             def show(info):
                 prog.advance(1)

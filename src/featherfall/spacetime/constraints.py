@@ -51,10 +51,13 @@ class ConstraintSet:
     tolerance: float = 1e-12
     max_passes: int = 100
     _by_key: dict = field(default_factory=dict, repr=False)
+    _by_frame: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         for b in self.balls:
             self._by_key.setdefault((b.object, b.frame, b.kind), []).append(b)
+        for key, group in self._by_key.items():
+            self._by_frame.setdefault(key[1], []).append((key, group))
 
     @classmethod
     def from_scene(cls, scene, members: list[np.ndarray], masses: np.ndarray) -> "ConstraintSet":
@@ -76,10 +79,17 @@ class ConstraintSet:
     def centre(self, A: np.ndarray, o: int, frame: int) -> np.ndarray:
         return self.weights[o] @ A[frame, self.members[o]]
 
-    def project(self, X: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Return copies of X, V (frames, n, 3) with every constraint met (to ``tolerance``)."""
+    def _groups(self, first: int, count: int):
+        """The constraint groups on frames ``first .. first + count - 1``."""
+        return [kg for f in range(first, first + count) for kg in self._by_frame.get(f, ())]
+
+    def project(self, X: np.ndarray, V: np.ndarray, first: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Return copies of X, V (frames, n, 3) with every constraint met (to ``tolerance``).
+        ``first``: the frame number of ``X[0]`` (a window of frames); only that window's
+        constraints apply."""
         X, V = X.copy(), V.copy()
-        for (o, frame, kind), group in self._by_key.items():
+        for (o, frame, kind), group in self._groups(first, len(X)):
+            frame -= first
             A = X if kind == "position" else V
             c0 = self.centre(A, o, frame)
             if all(np.linalg.norm(c0 - b.target) <= b.radius + self.tolerance for b in group):
@@ -93,11 +103,18 @@ class ConstraintSet:
             A[frame, self.members[o]] += c - c0
         return X, V
 
-    def mask_gradient(self, gX: np.ndarray, gV: np.ndarray) -> None:
+    def project_frame(self, x: np.ndarray, v: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """One frame's state (n, 3) with that frame's constraints met (copies)."""
+        X, V = self.project(x[None], v[None], first=frame)
+        return X[0], V[0]
+
+    def mask_gradient(self, gX: np.ndarray, gV: np.ndarray, first: int = 0) -> None:
         """Project, in place, the gradient onto the directions that keep the centre of every
         exactly (radius 0) constrained cluster fixed: gᵢ ← gᵢ − wᵢ (Σₖ wₖ gₖ) / Σₖ wₖ².  A step
-        along the result leaves those centres where the projection put them."""
-        for (o, frame, kind), group in self._by_key.items():
+        along the result leaves those centres where the projection put them.  ``first``: the
+        frame number of ``gX[0]``."""
+        for (o, frame, kind), group in self._groups(first, len(gX)):
+            frame -= first
             if any(b.radius == 0 for b in group):
                 g = gX if kind == "position" else gV
                 idx, w = self.members[o], self.weights[o]

@@ -27,18 +27,20 @@ class SPHPredictor:
     predicting frame ``frame`` from ``frame - 1``). The external field is data, not a
     variable: no gradient flows to it.
 
-    The last forward trajectory is kept, so the two VJPs that
-    :func:`dynamics_terms` asks for at each frame reuse the forward pass of the call.
+    The forward trajectories of the last ``cache_frames`` frames are kept (keyed by frame,
+    checked against the inputs bit for bit), so a gradient evaluated right after a value, or
+    after a forward sweep over a window of frames, reuses those forward passes.
     """
 
-    def __init__(self, m, kind, p: SPHParams, external=None):
+    def __init__(self, m, kind, p: SPHParams, external=None, cache_frames: int = 1):
         self.m = np.ascontiguousarray(m, dtype=np.float64)
         self.kind = np.ascontiguousarray(kind, dtype=np.int8)
         if self.m.ndim != 1 or self.kind.shape != self.m.shape:
             raise ValueError(f"m and kind must be (n,) arrays of equal length, got {self.m.shape}, {self.kind.shape}")
         self.p = p
         self.external = external
-        self._cache = None  # (frame, x, v, x1, v1, states)
+        self.cache_frames = max(1, int(cache_frames))
+        self._cache: dict = {}  # frame -> (frame, x, v, x1, v1, states), oldest first
 
     def _external(self, frame: int):
         e = self.external
@@ -53,12 +55,20 @@ class SPHPredictor:
     def _run(self, x, v, frame):
         x = np.ascontiguousarray(x, dtype=np.float64)
         v = np.ascontiguousarray(v, dtype=np.float64)
-        c = self._cache
-        if c is not None and c[0] == frame and np.array_equal(c[1], x) and np.array_equal(c[2], v):
+        c = self._cache.get(frame)
+        if c is not None and np.array_equal(c[1], x) and np.array_equal(c[2], v):
             return c
         x1, v1, states = frame_trajectory(x, v, self.m, self.kind, self.p, self._external(frame))
-        self._cache = (frame, x.copy(), v.copy(), x1, v1, states)
-        return self._cache
+        c = (frame, x.copy(), v.copy(), x1, v1, states)
+        self._cache.pop(frame, None)
+        self._cache[frame] = c
+        while len(self._cache) > self.cache_frames:
+            self._cache.pop(next(iter(self._cache)))
+        return c
+
+    def clear(self) -> None:
+        """Forget the kept forward passes."""
+        self._cache.clear()
 
     def __call__(self, x: np.ndarray, v: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
         c = self._run(x, v, frame)

@@ -23,6 +23,26 @@ from ..sph import Particles, SPHParams, make_gas_block, make_object_cluster
 from .constraints import ConstraintSet
 
 
+#: Mach number of the fastest expected flow (3 m/s) against the artificial sound speed: 0.3,
+#: so c0 = 10 m/s and 5 substeps per frame instead of 12 at Mach 0.1.  Density varies by about
+#: Mach², ~1 % at the 1 m/s typical of falling leaves and feathers and ~9 % at the fastest
+#: gusts, which the soft SPH terms of §5 tolerate (docs/design.md).
+SOUND_MACH = 0.3
+
+
+def terminal_speed(obj) -> float:
+    """Still-air terminal speed (m/s) of a scene object: the database tracer's for the built-in
+    leaves (leaf, maple) and feather (so the optimisation's objects fall like the database's), else from a
+    flat plate falling broadside, m g = ½ ρ c_d A V_t² with c_d = 1.2 and A half the square of
+    its size."""
+    from ..database.trace import TracerModel
+
+    if obj.model in ("leaf", "maple", "feather"):
+        return TracerModel.for_style("feather" if obj.model == "feather" else "leaf").terminal_speed
+    area = 0.5 * obj.size ** 2
+    return float(np.sqrt(2 * obj.mass * 9.81 / (1.2 * 1.2 * area)))
+
+
 @dataclass
 class OptimisationProblem:
     """Everything the solver needs: initial variables, particle properties, constraints.
@@ -67,7 +87,11 @@ class OptimisationProblem:
         gas = make_gas_block(lo, hi, spacing) if gas_spacing is not None else \
             Particles(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int8))
         # the air is closed in by the domain's walls (mirror particles), as the database's gas is
-        params = params or SPHParams.for_spacing(spacing, dt_frame=1.0 / scene.fps,
+        # aerodynamic drag on each object against the local air velocity (sph.model: k = g / V_t²)
+        drag = tuple(SPHParams.drag_coefficient(terminal_speed(o)) for o in scene.objects) \
+            if gas_spacing is not None else ()
+        params = params or SPHParams.for_spacing(spacing, mach=SOUND_MACH, dt_frame=1.0 / scene.fps, drag=drag,
+                                                 xsph_objects=False,
                                                  box=(tuple(lo), tuple(hi)) if gas_spacing is not None else None)
         P = plan["positions"]
         F, n_obj, _ = P.shape

@@ -115,6 +115,7 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
     section = {
         "iterations": res.iterations,
         "cost": res.cost,
+        "pass_starts": res.pass_starts,
         "terms": res.terms,
         "constraints": cons,
         "max_constraint_error": max((c["error"] - c["radius"] for c in cons), default=0.0),
@@ -131,6 +132,13 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
         "resumed": resumed,
         "moved_from_plan_m": float(np.max(np.linalg.norm(centres - problem.planned, axis=2))),
         "infeasible_constraints": infeasible_pairs(scene, problem.params.v_max),
+        "wind": res.wind.to_dict() if res.wind is not None else None,
+        "accepted_force_fields": res.accepted_fields,
+        "rejected_steps": res.rejected_steps,
+        "accepted_rollouts": res.accepted_rollouts,
+        "notes": res.notes,
+        "sph": {"c0": problem.params.c0, "h": problem.params.h, "substeps": problem.params.substeps,
+                "rho0": problem.params.rho0, "alpha": problem.params.alpha},
     }
     update_report(out, {"optimization": section})
     return section

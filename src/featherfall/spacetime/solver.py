@@ -31,29 +31,52 @@ from ..fields import ForceField, SpacetimeVortex
 from .constraints import ConstraintSet
 from .predictor import SPHPredictor
 from .problem import OptimisationProblem
-from .terms import SmoothnessTerm, dynamics_terms, spatial_mean_operator
+from .terms import SmoothnessTerm, spatial_mean_from_pairs
 from .vortexfit import estimate_forces, fit_vortex
+from .windfit import WindGrid, fit_wind
 
 
 @dataclass
 class OptimiseOptions:
-    c1: float = 1.0
+    """Weights, schedule and method of the optimisation.
+
+    c1: weight of E_x; ``None`` means 1/Δt² (Δt the frame interval), so a position residual
+    counts like the velocity residual that would cause it over one frame (with c1 = 1, E_x
+    is ~1000× smaller than E_v at 30 fps and the optimiser would trade physical velocities for
+    position jumps at almost no cost).  window: frames per subset (§5's "a subset of the
+    variables at a time"); ``None`` optimises all frames together.  iterations: accepted steps
+    per window and outer pass at most.  rollout: try the projected forward sweep first in each
+    window.  blowup_speed: a predicted speed above this (m/s), or a non-finite state, rejects
+    the step.
+    """
+
+    c1: float | None = None
     c2: float = 1.0
     c3: float = 0.1
     c31: float = 0.5
     c32: float = 0.5
     w: int = 3  # E_c temporal half-window, frames
-    method: str = "pgd"
+    method: str = "lbfgs"
     outer: int = 3
     iterations: int = 10
-    window: int | None = None
+    window: int | None = 30
     memory: int = 8
     min_vortex_frames: int = 10
-    max_backtracks: int = 30
+    max_vortex_residual: float = 0.9  # keep a fitted vortex only if its RMS misfit is below this share
+    wind: bool = True  # fit the nonparametric wind field (§5) with the vortices
+    wind_nodes: int = 9  # lattice nodes per axis (0.5 m apart in a 4 m box)
+    wind_frames_per_node: int = 5
+    wind_smoothness: float = 1e-3
+    max_backtracks: int = 20
+    rollout: bool = False
+    rollout_impulse: bool = True
+    blowup_speed: float = 50.0
 
     def __post_init__(self) -> None:
         if self.method not in ("pgd", "lbfgs"):
             raise ValueError(f"method {self.method!r}: expected 'pgd' or 'lbfgs'")
+        if self.window is not None and self.window < 1:
+            raise ValueError(f"window must be None or >= 1 frame, got {self.window}")
 
 
 @dataclass
@@ -69,44 +92,167 @@ class OptimiseResult:
     interrupted: bool = False
     outer_reached: int = 0  # the outer pass running when the optimisation ended
     notes: list[str] = field(default_factory=list)
+    rejected_steps: int = 0  # trial steps rejected because SPH blew up (non-finite or too fast)
+    accepted_rollouts: int = 0
+    pass_starts: list[int] = field(default_factory=list)  # indices into cost where an outer pass began
+    wind: "WindGrid | None" = None
+    accepted_fields: int = 0  # force-field refits that lowered E and were kept
 
 
 def neighbour_operators(X: np.ndarray, radius: float) -> list:
     """E_c's spatial averaging operator per frame: every particle within ``radius``."""
-    ops = []
-    n = X.shape[1]
-    for f in range(X.shape[0]):
-        pairs = cKDTree(X[f]).query_pairs(radius, output_type="ndarray")
-        nb = [[] for _ in range(n)]
-        for i, j in pairs:
-            nb[i].append(j)
-            nb[j].append(i)
-        ops.append(spatial_mean_operator(nb, n))
-    return ops
+    return [NeighbourOperators(X, radius)[f] for f in range(X.shape[0])]
+
+
+class NeighbourOperators:
+    """E_c's spatial averaging operators, one per frame, built on demand from a fixed copy of
+    the positions (so they stay the same operators however often they are rebuilt) and kept
+    for the last ``keep`` frames asked for: memory follows the window being optimised, not the
+    sequence (all 300 operators of the paper-scale problem would take ~0.8 GB)."""
+
+    def __init__(self, X: np.ndarray, radius: float, keep: int = 64):
+        self.X, self.radius, self.keep = X.copy(), float(radius), int(keep)
+        self._cache: dict[int, object] = {}
+
+    def __len__(self) -> int:
+        return len(self.X)
+
+    def __getitem__(self, f: int):
+        op = self._cache.get(f)
+        if op is None:
+            pairs = cKDTree(self.X[f]).query_pairs(self.radius, output_type="ndarray")
+            op = spatial_mean_from_pairs(pairs, self.X.shape[1])
+            self._cache[f] = op
+            while len(self._cache) > self.keep:
+                self._cache.pop(next(iter(self._cache)))
+        return op
 
 
 class Objective:
-    """E and its gradient for the current external field and neighbour sets."""
+    """E and its gradient for the current external field and neighbour sets, over all frames
+    (``__call__``) or over the terms that depend on one window of frames (``window``)."""
 
-    def __init__(self, problem: OptimisationProblem, opts: OptimiseOptions, external: list[np.ndarray] | None):
+    def __init__(self, problem: OptimisationProblem, opts: OptimiseOptions, external: list[np.ndarray] | None,
+                 cache_frames: int = 1):
         self.p, self.o = problem, opts
         ext = (lambda j: external[j]) if external is not None else None
-        self.predictor = SPHPredictor(problem.m, problem.kind, problem.params, external=ext)
+        self.predictor = SPHPredictor(problem.m, problem.kind, problem.params, external=ext,
+                                      cache_frames=cache_frames)
         self.smooth: SmoothnessTerm | None = None
+        self.c1 = opts.c1 if opts.c1 is not None else 1.0 / problem.params.dt_frame ** 2
+        lo, hi = (np.asarray(a, float) for a in problem.scene.domain)
+        reach = 10.0 * float(np.max(hi - lo))
+        self._bounds = (lo - reach, hi + reach)
+        self.rejected = 0
 
-    def refresh_neighbours(self, X: np.ndarray) -> None:
-        self.smooth = SmoothnessTerm(neighbour_operators(X, 2 * self.p.params.h), self.o.w, self.o.c31, self.o.c32)
+    def refresh_neighbours(self, X: np.ndarray, keep: int = 64) -> None:
+        """E_c's neighbour sets from positions X (every particle within the SPH support 2h)."""
+        self.smooth = SmoothnessTerm(NeighbourOperators(X, 2 * self.p.params.h, keep), self.o.w, self.o.c31,
+                                     self.o.c32)
+
+    def weighted(self, parts: dict) -> float:
+        return self.c1 * parts["E_x"] + self.o.c2 * parts["E_v"] + self.o.c3 * parts["E_c"]
+
+    def sane(self, x: np.ndarray, v: np.ndarray) -> bool:
+        """A state the predictor can take: finite, inside a generous box, slower than blow-up."""
+        lo, hi = self._bounds
+        return bool(np.all(np.isfinite(x)) and np.all(np.isfinite(v)) and np.all(x > lo) and np.all(x < hi)
+                    and float(np.max(np.abs(v), initial=0.0)) <= self.o.blowup_speed)
+
+    def window(self, X: np.ndarray, V: np.ndarray, a: int, b: int) -> "WindowCost":
+        return WindowCost(self, X, V, a, b)
 
     def __call__(self, X: np.ndarray, V: np.ndarray):
-        ex, ev = dynamics_terms(X, V, self.predictor)
-        ec = self.smooth(V)
-        o = self.o
-        e = o.c1 * ex.value + o.c2 * ev.value + o.c3 * ec.value
-        gX = o.c1 * ex.grad_x + o.c2 * ev.grad_x
-        gV = o.c1 * ex.grad_v + o.c2 * ev.grad_v + o.c3 * ec.grad_v
-        if not np.isfinite(e) or not (np.all(np.isfinite(gX)) and np.all(np.isfinite(gV))):
-            return np.inf, gX, gV, {"E_x": ex.value, "E_v": ev.value, "E_c": ec.value}
-        return e, gX, gV, {"E_x": ex.value, "E_v": ev.value, "E_c": ec.value}
+        """(E, dE/dX, dE/dV, {term: value}) over all frames; E = inf if SPH blows up."""
+        return self.window(X, V, 0, len(X) - 1).evaluate(X, V)
+
+
+class WindowCost:
+    """The terms of E that depend on frames a..b (inclusive), as a function of those frames'
+    states; the other frames are read from X, V (held fixed).  E_x and E_v of the transitions
+    a → a+1 … b+1 (the transition into frame a from a−1 too), E_c's ``local`` part.  The other
+    terms of E do not change when only frames a..b do, so a decrease of this cost is the same
+    decrease of E, and one evaluation costs b − a + 2 SPH frames instead of all of them."""
+
+    def __init__(self, obj: Objective, X: np.ndarray, V: np.ndarray, a: int, b: int):
+        F = len(X)
+        if not (0 <= a <= b < F):
+            raise ValueError(f"window {a}..{b} outside frames 0..{F - 1}")
+        self.obj, self.X, self.V, self.a, self.b = obj, X, V, a, b
+        self.transitions = range(max(a, 1), min(b + 1, F - 1) + 1)
+        self.lo, self.hi = obj.smooth.window_range(a, b)
+
+    def _state(self, Xw, Vw, f):
+        return (Xw[f - self.a], Vw[f - self.a]) if self.a <= f <= self.b else (self.X[f], self.V[f])
+
+    def evaluate(self, Xw: np.ndarray, Vw: np.ndarray, grad: bool = True):
+        """(cost, dcost/dXw, dcost/dVw, {term: local value}); cost inf when SPH blows up."""
+        obj, a, b = self.obj, self.a, self.b
+        pred, c1, c2 = obj.predictor, obj.c1, obj.o.c2
+        gX, gV = np.zeros_like(Xw), np.zeros_like(Vw)
+        ex = ev = 0.0
+        bad = (np.inf, gX, gV, {"E_x": np.inf, "E_v": np.inf, "E_c": np.inf})
+        for j in self.transitions:
+            x0, v0 = self._state(Xw, Vw, j - 1)
+            x1, v1 = self._state(Xw, Vw, j)
+            if not obj.sane(x0, v0):
+                obj.rejected += 1
+                return bad
+            try:
+                xt, vt = pred(x0, v0, j)
+            except (ValueError, FloatingPointError, ZeroDivisionError):
+                obj.rejected += 1
+                return bad
+            if not obj.sane(xt, vt):
+                obj.rejected += 1
+                return bad
+            rx, rv = xt - x1, vt - v1
+            ex += float(np.sum(rx * rx))
+            ev += float(np.sum(rv * rv))
+            if not grad:
+                continue
+            if a <= j <= b:
+                gX[j - a] -= 2 * c1 * rx
+                gV[j - a] -= 2 * c2 * rv
+            if a <= j - 1 <= b:
+                gx, gv = pred.vjp(x0, v0, j, 2 * c1 * rx, 2 * c2 * rv)
+                gX[j - 1 - a] += gx
+                gV[j - 1 - a] += gv
+        Vs = self.V[self.lo:self.hi].copy()
+        Vs[a - self.lo:b - self.lo + 1] = Vw
+        ec, gc = obj.smooth.local(Vs, self.lo, a, b)
+        parts = {"E_x": ex, "E_v": ev, "E_c": ec}
+        e = obj.weighted(parts)
+        if grad:
+            gV += obj.o.c3 * gc
+            if not (np.isfinite(e) and np.all(np.isfinite(gX)) and np.all(np.isfinite(gV))):
+                obj.rejected += 1
+                return bad
+        return e, gX, gV, parts
+
+    def rollout(self, Xw: np.ndarray, Vw: np.ndarray, cs: ConstraintSet):
+        """The projected forward sweep: each frame of the window in turn becomes the SPH
+        prediction from the frame before, projected onto its constraints.  This minimises the
+        transition into each frame over that frame alone (the projection is the closest point
+        of the constraint set to the prediction); it is a candidate step, accepted only if it
+        lowers E.  Returns None if SPH blows up on the way."""
+        Xr, Vr = Xw.copy(), Vw.copy()
+        a = self.a
+        for f in range(max(a, 1), self.b + 1):
+            x0, v0 = self._state(Xr, Vr, f - 1)
+            if not self.obj.sane(x0, v0):
+                return None
+            try:
+                xt, vt = self.obj.predictor(x0, v0, f)
+            except (ValueError, FloatingPointError, ZeroDivisionError):
+                return None
+            xp, _ = cs.project_frame(xt, vt, f)
+            if self.obj.o.rollout_impulse:
+                # the projection acts as an impulse: the velocity takes the displacement over
+                # one frame, so the next prediction continues along the constrained motion
+                vt = vt + (xp - xt) / self.obj.p.params.dt_frame
+            Xr[f - a], Vr[f - a] = cs.project_frame(xp, vt, f)
+        return Xr, Vr
 
 
 def _vortex_stretches(annotations: np.ndarray, min_len: int) -> list[tuple[int, int, int]]:
@@ -122,13 +268,13 @@ def _vortex_stretches(annotations: np.ndarray, min_len: int) -> list[tuple[int, 
 
 
 def fit_vortices(problem: OptimisationProblem, X: np.ndarray, V: np.ndarray, opts: OptimiseOptions,
-                 previous: list[SpacetimeVortex]) -> list[SpacetimeVortex]:
+                 previous: list[SpacetimeVortex], forces: np.ndarray | None = None) -> list[SpacetimeVortex]:
     """The vortex stage: one vortex per annotated stretch, fitted to the estimated forces on the
     object's centre along it (warm-started from the previous pass's vortex of that stretch)."""
     stretches = _vortex_stretches(problem.annotations, opts.min_vortex_frames)
     if not stretches:
         return []
-    F = estimate_forces(X, V, problem.m, problem.kind, problem.params)
+    F = forces if forces is not None else estimate_forces(X, V, problem.m, problem.kind, problem.params)
     dt = problem.params.dt_frame
     out = []
     for k, (o, a, b) in enumerate(stretches):
@@ -140,91 +286,142 @@ def fit_vortices(problem: OptimisationProblem, X: np.ndarray, V: np.ndarray, opt
             continue
         init = previous[k] if k < len(previous) else None
         try:
-            out.append(fit_vortex(pts, frames * dt, force, init=init).vortex)
+            fit = fit_vortex(pts, frames * dt, force, init=init, domain=problem.scene.domain,
+                             min_core=problem.params.h)
         except ValueError:
             continue
+        if fit.success and fit.relative_residual < opts.max_vortex_residual:
+            out.append(fit.vortex)  # a vortex that explains some of the needed force
     return out
 
 
-def external_field(vortices: list[SpacetimeVortex], X: np.ndarray, dt: float) -> list[np.ndarray] | None:
-    """Per frame j, the vortices' acceleration at the particles' positions of frame j−1 (held
-    fixed over the frame, as the predictor needs)."""
-    if not vortices:
+def external_field(vortices: list[SpacetimeVortex], X: np.ndarray, dt: float,
+                   wind: WindGrid | None = None) -> list[np.ndarray] | None:
+    """Per frame j, the vortices' and the wind's acceleration at the particles' positions of
+    frame j−1 (held fixed over the frame, as the predictor needs)."""
+    if not vortices and wind is None:
         return None
     field = ForceField(list(vortices), [])
-    return [np.zeros_like(X[0])] + [field.evaluate(X[j - 1], (j - 1) * dt) for j in range(1, len(X))]
+    out = [np.zeros_like(X[0])]
+    for j in range(1, len(X)):
+        t = (j - 1) * dt
+        a = field.evaluate(X[j - 1], t) if vortices else np.zeros_like(X[j - 1])
+        if wind is not None:
+            a = a + wind.evaluate(X[j - 1], t)
+        out.append(a)
+    return out
 
 
-def _masked(cs: ConstraintSet, gX, gV, frames: slice | None):
-    gX, gV = gX.copy(), gV.copy()
-    cs.mask_gradient(gX, gV)
-    if frames is not None:
-        keep = np.zeros(len(gX), bool)
-        keep[frames] = True
-        gX[~keep] = 0.0
-        gV[~keep] = 0.0
-    return gX, gV
+def _lbfgs_direction(g: np.ndarray, hist: list) -> np.ndarray:
+    """The two-loop recursion: −H g from the stored (s, y) pairs."""
+    q = g.copy()
+    coeffs = []
+    for s, y in reversed(hist):
+        rho = 1.0 / float(y @ s)
+        a = rho * float(s @ q)
+        q -= a * y
+        coeffs.append((rho, a, s, y))
+    s, y = hist[-1]
+    q *= float(s @ y) / float(y @ y)
+    for rho, a, s, y in reversed(coeffs):
+        q += (a - rho * float(y @ q)) * s
+    return -q
 
 
-def _state_stage(obj: Objective, cs: ConstraintSet, X, V, opts: OptimiseOptions, steps: int, frames,
-                 record: Callable, stop: Callable[[], bool]):
-    """``steps`` monotone projected iterations on the variables of ``frames`` (all when None)."""
-    e, gX, gV, parts = obj(X, V)
-    gX, gV = _masked(cs, gX, gV, frames)
-    alpha = 1.0 / max(float(np.sqrt(np.sum(gX ** 2) + np.sum(gV ** 2))), 1e-12) * 1e-2
+class _Totals:
+    """E and its terms over all frames, kept up to date as windows change by adding the change
+    of each window's local terms to the full evaluation made at the start of the pass."""
+
+    def __init__(self, obj: Objective, parts: dict):
+        self.obj, self.parts = obj, dict(parts)
+
+    def update(self, old: dict, new: dict) -> None:
+        for k in self.parts:
+            self.parts[k] += new[k] - old[k]
+
+    @property
+    def value(self) -> float:
+        return self.obj.weighted(self.parts)
+
+
+def _window_stage(obj: Objective, cs: ConstraintSet, X, V, a: int, b: int, opts: OptimiseOptions, steps: int,
+                  totals: _Totals, record: Callable, stop: Callable[[], bool], counters: dict) -> None:
+    """Up to ``steps`` monotone projected steps on the states of frames a..b (X, V updated in
+    place on every accepted step); the projected forward sweep is tried first."""
+    wc = obj.window(X, V, a, b)
+    Xw, Vw = X[a:b + 1].copy(), V[a:b + 1].copy()
+    e, gX, gV, parts = wc.evaluate(Xw, Vw)
+    if not np.isfinite(e):
+        return
+
+    def accept(Xn, Vn, en, pn):
+        nonlocal Xw, Vw, e, parts
+        X[a:b + 1] = Xn
+        V[a:b + 1] = Vn
+        totals.update(parts, pn)
+        Xw, Vw, e, parts = Xn, Vn, en, pn
+        record(totals.value, totals.parts, X, V)
+
+    if opts.rollout and not stop():
+        cand = wc.rollout(Xw, Vw, cs)
+        if cand is not None:
+            en, gXn, gVn, pn = wc.evaluate(*cand)
+            if np.isfinite(en) and en < e:
+                accept(cand[0], cand[1], en, pn)
+                gX, gV = gXn, gVn
+                counters["rollouts"] += 1
+    cs.mask_gradient(gX, gV, first=a)
+    size = Xw.size
+    g = np.concatenate([gX.ravel(), gV.ravel()])
+    # first step: the one that would halve this window's cost if it were linear along −g
+    # (E is a sum of squares, so E/|g|² is the Gauss-Newton scale), then backtracking
+    alpha = 0.5 * e / max(float(g @ g), 1e-300)
     hist: list[tuple[np.ndarray, np.ndarray]] = []
     for _ in range(steps):
         if stop():
             break
-        g = np.concatenate([gX.ravel(), gV.ravel()])
         if opts.method == "lbfgs" and hist:
-            q = g.copy()
-            coeffs = []
-            for s, y in reversed(hist):
-                rho = 1.0 / float(y @ s)
-                a = rho * float(s @ q)
-                q -= a * y
-                coeffs.append((rho, a, s, y))
-            s, y = hist[-1]
-            q *= float(s @ y) / float(y @ y)
-            for rho, a, s, y in reversed(coeffs):
-                q += (a - rho * float(y @ q)) * s
-            d = -q
+            d = _lbfgs_direction(g, hist)
             if float(d @ g) >= 0:
                 d, hist = -g, []
-            step = 1.0
+                step = alpha
+            else:
+                step = 1.0
         else:
-            d = -g
-            step = alpha
-        accepted = False
-        first = True
+            d, step = -g, alpha
+        first_try, accepted = True, False
         for _ in range(opts.max_backtracks):
-            dX, dV = d[: X.size].reshape(X.shape), d[X.size:].reshape(V.shape)
-            Xn, Vn = cs.project(X + step * dX, V + step * dV)
-            en, gXn, gVn, pn = obj(Xn, Vn)
+            Xn, Vn = cs.project(Xw + step * d[:size].reshape(Xw.shape), Vw + step * d[size:].reshape(Vw.shape),
+                                first=a)
+            en, gXn, gVn, pn = wc.evaluate(Xn, Vn)
             if np.isfinite(en) and en < e:
                 accepted = True
                 break
             step *= 0.5
-            first = False
+            first_try = False
         if not accepted:
-            break  # no decrease along the projected path: converged for this stage
-        gXn, gVn = _masked(cs, gXn, gVn, frames)
+            break  # no decrease along the projected path: this window is converged for now
+        cs.mask_gradient(gXn, gVn, first=a)
         gn = np.concatenate([gXn.ravel(), gVn.ravel()])
-        s = np.concatenate([(Xn - X).ravel(), (Vn - V).ravel()])
+        s_vec = np.concatenate([(Xn - Xw).ravel(), (Vn - Vw).ravel()])
         y = gn - g
-        sy = float(s @ y)
-        if sy > 1e-16 * float(s @ s):  # positive curvature: a Barzilai-Borwein step and an L-BFGS pair
+        sy = float(s_vec @ y)
+        if sy > 1e-16 * float(s_vec @ s_vec):  # positive curvature: a Barzilai-Borwein step, an L-BFGS pair
             alpha = sy / float(y @ y)
-            hist.append((s, y))
+            hist.append((s_vec, y))
             hist = hist[-opts.memory:]
-        elif d is not None and step == alpha:
+        elif opts.method == "pgd" or not hist:
             # negative curvature along the step (E is not convex): the step was accepted, so try
             # a longer one next time, or keep the shorter one the backtracking found
-            alpha = alpha * 2.0 if first else step
-        X, V, e, gX, gV, parts = Xn, Vn, en, gXn, gVn, pn
-        record(e, parts, X, V)
-    return X, V
+            alpha = alpha * 2.0 if first_try else step
+        accept(Xn, Vn, en, pn)
+        g = gn
+
+
+def _windows(frames: int, window: int | None) -> list[tuple[int, int]]:
+    if not window or window >= frames:
+        return [(0, frames - 1)]
+    return [(a, min(frames - 1, a + window - 1)) for a in range(0, frames, window)]
 
 
 def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, *,
@@ -233,7 +430,11 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
              on_iterate: Callable[[np.ndarray, np.ndarray, int], None] | None = None) -> OptimiseResult:
     """Run the alternating optimisation (§5) from the plan (or ``start``, resuming at outer pass
     ``start_outer``).  ``on_iterate(X, V, outer)`` sees every accepted iterate (checkpoints);
-    Ctrl-C returns the last accepted iterate with ``interrupted`` set."""
+    Ctrl-C returns the last accepted iterate with ``interrupted`` set.
+
+    Each outer pass: fit the vortices, evaluate E over all frames (forward SPH only), then
+    sweep the windows of frames in time order, each with the projected forward sweep and then
+    up to ``iterations`` projected L-BFGS (or gradient) steps.  Every accepted step lowers E."""
     from .constraints import PathInfluence
 
     opts = opts or OptimiseOptions()
@@ -241,49 +442,105 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     X, V = (problem.X0.copy(), problem.V0.copy()) if start is None else (start[0].copy(), start[1].copy())
     hard = problem.constraints
     X, V = hard.project(X, V)
+    F = len(X)
     influence = PathInfluence(problem.planned)
     pinned = {(b.object, b.frame) for b in hard.balls if b.kind == "position"}
     cost, terms, cerr = [], [], []
     vortices: list[SpacetimeVortex] = []
     state = {"n": 0, "outer": start_outer}
+    counters = {"rollouts": 0, "rejected": 0, "fields": 0}
+    notes: list[str] = []
     interrupted = False
+    windows = _windows(F, opts.window)
+    cache = max(b - a + 3 for a, b in windows)
 
-    def record(e, parts, Xc, Vc):
-        state["n"] += 1
-        state["X"], state["V"] = Xc, Vc  # the latest accepted iterate is the best of its pass
+    pass_starts: list[int] = []
+
+    def record(e, parts, Xc, Vc, begin=False):
+        if begin:
+            pass_starts.append(len(cost))
+        else:
+            state["n"] += 1
         cost.append(float(e))
         terms.append({k: float(v) for k, v in parts.items()})
         err = max((v["excess"] for v in hard.violations(Xc, Vc)), default=0.0)
         cerr.append(err)
         if progress:
-            progress({"iteration": state["n"], "cost": float(e), **parts, "constraint_error": err})
-        if on_iterate:
+            progress({"iteration": state["n"], "outer": state["outer"], "cost": float(e), **parts,
+                      "constraint_error": err})
+        if on_iterate and not begin:
             on_iterate(Xc, Vc, state["outer"])
+
+    obj: Objective | None = None
+    totals: _Totals | None = None
+    wind: WindGrid | None = None
+    dt = problem.params.dt_frame
+
+    def fresh(vs, wd):
+        o = Objective(problem, opts, external_field(vs, X, dt, wd), cache_frames=cache)
+        o.refresh_neighbours(X, keep=cache + 4 * opts.w + 2)
+        e, _, _, parts = o.window(X, V, 0, F - 1).evaluate(X, V, grad=False)
+        return o, (_Totals(o, parts) if np.isfinite(e) else None)
 
     try:
         for k in range(start_outer, opts.outer):
             state["outer"] = k
-            vortices = fit_vortices(problem, X, V, opts, vortices)
-            obj = Objective(problem, opts, external_field(vortices, X, problem.params.dt_frame))
-            obj.refresh_neighbours(X)
+            if obj is not None:
+                counters["rejected"] += obj.rejected
+                obj.rejected = 0
+            if totals is None:
+                obj, totals = fresh(vortices, wind)
+                if totals is None:
+                    raise FloatingPointError("the SPH prediction of the starting motion is not finite")
+            record(totals.value, totals.parts, X, V, begin=True)  # the pass's start
+            # force stage (the field's parameters are variables of S too): vortices fitted along
+            # the vortex stretches, then the wind field to the rest of the needed force; they
+            # replace the previous field only if they lower E at the current motion, and count
+            # as an iteration when they do
+            needed = estimate_forces(X, V, problem.m, problem.kind, problem.params)
+            fitted = fit_vortices(problem, X, V, opts, vortices, forces=needed)
+            candidates = []  # (vortices, wind): the vortices with the wind fitted to the rest
+            if opts.wind:   # of the needed force, and the wind alone fitted to all of it
+                vf = external_field(fitted, X, dt)
+                fit = dict(nodes=opts.wind_nodes, frames_per_node=opts.wind_frames_per_node,
+                           smoothness=opts.wind_smoothness)
+                if vf is not None:
+                    candidates.append((fitted, fit_wind(X, needed - np.stack(vf), dt, problem.scene.domain, **fit)))
+                    del vf
+                candidates.append(([], fit_wind(X, needed, dt, problem.scene.domain, **fit)))
+            elif fitted:
+                candidates.append((fitted, None))
+            del needed
+            best = None
+            obj.predictor.clear()  # one objective's kept forward passes at a time
+            for vs, wd in candidates:
+                o_new, t_new = fresh(vs, wd)
+                if t_new is not None and t_new.value < (best[1].value if best else totals.value):
+                    best = (o_new, t_new, vs, wd)
+                o_new.predictor.clear()
+                del o_new
+            if best is not None:
+                obj, totals, vortices, wind = best
+                counters["fields"] += 1
+                record(totals.value, totals.parts, X, V)
+            elif candidates:
+                notes.append(f"pass {k + 1}: no refitted force field ({len(fitted)} vortices fitted) lowered E; "
+                             f"kept the previous")
+            del best
             balls = influence.balls(k, skip=pinned)
             cs = ConstraintSet(balls + hard.balls, hard.members, hard.weights)
-            if not cost:
-                e, _, _, parts = obj(X, V)
-                record(e, parts, X, V)
-            if opts.window:
-                F = len(X)
-                for a in range(0, F, opts.window):
-                    X, V = _state_stage(obj, cs, X, V, opts, max(1, opts.iterations // max(1, F // opts.window)),
-                                        slice(a, min(F, a + opts.window + 1)), record, stop)
-            else:
-                X, V = _state_stage(obj, cs, X, V, opts, opts.iterations, None, record, stop)
+            for a, b in windows:
+                if stop():
+                    break
+                _window_stage(obj, cs, X, V, a, b, opts, opts.iterations, totals, record, stop, counters)
             if stop():
                 interrupted = True
                 break
     except KeyboardInterrupt:
         interrupted = True
-        X, V = state.get("X", X), state.get("V", V)
+    if obj is not None:
+        counters["rejected"] += obj.rejected
     X, V = hard.project(X, V)
     return OptimiseResult(X, V, cost, terms, cerr, vortices, time.perf_counter() - t0, state["n"], interrupted,
-                          state["outer"])
+                          state["outer"], notes, rejected_steps=counters["rejected"], accepted_rollouts=counters["rollouts"],
+                          pass_starts=pass_starts, wind=wind, accepted_fields=counters["fields"])

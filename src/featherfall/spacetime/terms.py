@@ -83,6 +83,16 @@ def spatial_mean_operator(neighbours: list[np.ndarray], n: int) -> sp.csr_matrix
     return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
 
+def spatial_mean_from_pairs(pairs: np.ndarray, n: int) -> sp.csr_matrix:
+    """``spatial_mean_operator`` from an (m, 2) array of unordered neighbour pairs (i ≠ j)."""
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    count = np.bincount(rows, minlength=n).astype(float)
+    vals = 1.0 / count[rows] if rows.size else np.zeros(0)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+
+
 def temporal_mean_operator(frames: int, w: int) -> sp.csr_matrix:
     """(frames, frames): row j averages frames k with 0 < |k − j| <= w_j, where the window
     w_j = min(w, j, frames − 1 − j) shrinks symmetrically near the ends, so a velocity that
@@ -139,6 +149,41 @@ class SmoothnessTerm:
         value += self.c32 * float(np.sum(r * r))
         g += (2 * self.c32 * (r - T.T @ r)).reshape(V.shape)
         return TermValue("E_c", value, np.zeros_like(V), g)
+
+    def window_range(self, a: int, b: int) -> tuple[int, int]:
+        """The frames ``lo .. hi - 1`` whose velocities the terms touching frames a..b read."""
+        F = len(self.spatial)
+        return max(0, a - 2 * self.w), min(F, b + 2 * self.w + 1)
+
+    def local(self, Vs: np.ndarray, lo: int, a: int, b: int) -> tuple[float, np.ndarray]:
+        """The part of E_c that depends on the velocities of frames a..b, and its gradient
+        with respect to them.  ``Vs`` holds frames ``lo .. lo + len(Vs) - 1`` with
+        ``(lo, lo + len(Vs)) == window_range(a, b)``.  The rest of E_c does not change when
+        only frames a..b do, so differences of ``local`` are differences of E_c."""
+        F = len(self.spatial)
+        if self._temporal is None or self._temporal.shape[0] != F:
+            self._temporal = temporal_mean_operator(F, self.w)
+        hi = lo + len(Vs)
+        if (lo, hi) != self.window_range(a, b):
+            raise ValueError(f"E_c window: frames {lo}..{hi - 1} given, {self.window_range(a, b)} needed")
+        g = np.zeros_like(Vs)
+        value = 0.0
+        for j in range(a, b + 1):
+            A = self.spatial[j]
+            has = (A.getnnz(axis=1) > 0)[:, None]
+            r = np.where(has, Vs[j - lo] - A @ Vs[j - lo], 0.0)
+            value += self.c31 * float(np.sum(r * r))
+            g[j - lo] += 2 * self.c31 * (r - A.T @ r)
+        r0, r1 = max(0, a - self.w), min(F - 1, b + self.w)
+        Tr = self._temporal[r0:r1 + 1, lo:hi]
+        flat = Vs.reshape(hi - lo, -1)
+        has = (self._temporal[r0:r1 + 1].getnnz(axis=1) > 0)[:, None]
+        r = np.where(has, flat[r0 - lo:r1 - lo + 1] - Tr @ flat, 0.0)
+        value += self.c32 * float(np.sum(r * r))
+        gt = -(Tr.T @ r)
+        gt[r0 - lo:r1 - lo + 1] += r
+        g += (2 * self.c32 * gt).reshape(Vs.shape)
+        return value, g[a - lo:b - lo + 1]
 
 
 @dataclass

@@ -86,12 +86,35 @@ def _model(theta, points, times):
     return f * np.exp(-4 * math.log(2) * s * s)[:, None]
 
 
+def fit_bounds(points: np.ndarray, times: np.ndarray, forces: np.ndarray, domain,
+               min_core: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Box bounds on the packed parameters that keep a fitted vortex physical and local to the
+    samples it explains: its centre within 0.5 m of the domain, half-length 5 cm to the samples'
+    extent (at least 0.5 m), core radius ``min_core`` to 2 m (no thinner than the SPH gas
+    resolves), centre in time within 1 s of the samples, duration 0.2 s to ten times their span
+    plus 1 s, and strength at most 4π times the samples' RMS force times their extent (a line
+    vortex's field at distance r is ~ ω / (2π r): twice what the samples' size and spread need)."""
+    lo, hi = (np.asarray(a, float) for a in domain)
+    rms = float(np.sqrt(np.mean(np.sum(forces ** 2, axis=1)))) or 1.0
+    extent = max(float(np.ptp(points, axis=0).max()), 0.5)
+    span = float(np.ptp(times))
+    smax = 4.0 * math.pi * rms * extent
+    lower = np.array([*(lo - 0.5), -np.inf, -0.5 * math.pi, math.log(0.05), -smax, times.min() - 1.0,
+                      math.log(0.2), math.log(min_core)])
+    upper = np.array([*(hi + 0.5), np.inf, 0.5 * math.pi, math.log(extent), smax, times.max() + 1.0,
+                      math.log(10 * span + 1.0), math.log(max(2.0, 2 * min_core))])
+    return lower, upper
+
+
 def fit_vortex(points: np.ndarray, times: np.ndarray, forces: np.ndarray,
-               init: SpacetimeVortex | None = None, max_nfev: int = 400) -> VortexFit:
+               init: SpacetimeVortex | None = None, max_nfev: int = 400, domain=None,
+               min_core: float = 0.1) -> VortexFit:
     """Least-squares fit of Eq. 13 × G(t) to sampled accelerations.
 
     points (n, 3) metres, times (n,) seconds, forces (n, 3) m/s²; n ≥ 10 recommended.
     ``init`` (e.g. the previous iteration's vortex) replaces the data-driven initial guess.
+    ``domain`` ((3,), (3,)) metres: fit within :func:`fit_bounds` (the starting point is
+    clipped into them); ``None`` fits unbounded.
     """
     points = np.asarray(points, float)
     times = np.asarray(times, float)
@@ -101,11 +124,19 @@ def fit_vortex(points: np.ndarray, times: np.ndarray, forces: np.ndarray,
     if len(points) < 4:
         raise ValueError(f"fit_vortex: need at least 4 samples, got {len(points)}")
     start = _pack(init if init is not None else initial_guess(points, times, forces))
+    bounds = (-np.inf, np.inf)
+    if domain is not None:
+        lower, upper = fit_bounds(points, times, forces, domain, min_core)
+        start[4] = math.asin(math.sin(start[4]))  # elevation into [-pi/2, pi/2]
+        width = upper - lower
+        inner = np.where(np.isfinite(width), 1e-9 * np.maximum(width, 1.0), 0.0)
+        start = np.clip(start, lower + inner, upper - inner)
+        bounds = (lower, upper)
 
     def residual(theta):
         return (_model(theta, points, times) - forces).ravel()
 
-    res = least_squares(residual, start, method="trf", max_nfev=max_nfev, x_scale="jac")
+    res = least_squares(residual, start, method="trf", max_nfev=max_nfev, x_scale="jac", bounds=bounds)
     rms = float(np.sqrt(np.mean(res.fun ** 2) * 3))
     rms_f = float(np.sqrt(np.mean(np.sum(forces ** 2, axis=1))))
     return VortexFit(_unpack(res.x), rms, rms_f, int(res.nfev), bool(res.success))

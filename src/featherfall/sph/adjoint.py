@@ -6,19 +6,24 @@ One substep of :func:`featherfall.sph.step.substep` (in open space; walls below)
     rho_i = m_i W(0) + sum_j m_j W(r_ij)                       summation density
     q_i   = P(rho_i) / rho_i^2,  P = P0 ((rho/rho0)^gamma - 1)  Tait, Eq. 12
     a_i   = -sum_j m_j (q_i + q_j + Pi_ij) G(r_ij) x_ij + ext_i + g [kind_i > 0]   Eq. 9
+    a_i  += D_i [kind_i > 0] - [kind_i = 0] sum_o (m_o / m_i) D_o W(r_io) / S_o    object drag
+    D_o   = k_o |w_o| w_o,  w_o = U_o / S_o - v_o,  S_o = sum_g W(r_og),  U_o = sum_g W(r_og) v_g
     v1    = R (v + dt a)                                        rigid velocity averaging
     dv_i  = eps sum_j m_j (v1_j - v1_i) W(r_ij) / rho_bar_ij    XSPH, Eq. 10
     x1    = x + dt R (v1 + dv)                                  drift, Eq. 11
 
-with ``G(r) = W'(r) / r`` and ``R`` the (linear) mass-weighted cluster averaging. This
-module back-propagates a cotangent ``(gx1, gv1)`` through these lines in reverse order;
-the three pair loops (XSPH, momentum, density) are Numba kernels.
+with ``G(r) = W'(r) / r`` and ``R`` the (linear) mass-weighted cluster averaging. The drag
+line (``SPHParams.drag``; ``D_o = 0`` for gas, for ``k_o = 0`` and where ``S_o = 0``) sums over
+the object-gas pairs: ``o`` an object particle with coefficient ``k_o``, ``g`` (resp. ``i``)
+its gas neighbours; ``d(|w| w)/dw = |w| I + w w^T / |w|`` (0 at ``w = 0``, where ``|w| w`` is
+still C1). This module back-propagates a cotangent ``(gx1, gv1)`` through these lines in
+reverse order; the four pair loops (XSPH, momentum, drag, density) are Numba kernels.
 
 What is held fixed: the masses, kinds, ``dt``, the external field and the neighbour
 pair list. Holding the pair list fixed loses nothing here: a pair enters or leaves the
 list only at ``r = 2 h``, where the Wendland C2 kernel vanishes together with its first
-two derivatives, so every term (density, pressure force, viscosity, XSPH) goes to zero
-smoothly and the gradient computed on the fixed list is the gradient of the real map.
+two derivatives, so every term (density, pressure force, viscosity, drag sums S and U,
+XSPH) goes to zero smoothly and the gradient computed on the fixed list is the gradient of the real map.
 
 Walls (``p.box``): each mirror particle of :func:`featherfall.sph.step.mirror_ghosts` is
 a linear image of its source, ``x_g = F x_s + b``, ``v_g = F v_s`` (``F = diag(flip)``, entries
@@ -38,8 +43,10 @@ coordinate slope 0; an object cluster shifted back moves with its extreme partic
 
 What is not differentiable: the viscosity switch ``v_ij . x_ij < 0`` (``Pi_ij`` is
 continuous at the switch, its derivative jumps when ``alpha > 0``; the branch taken by the
-forward pass is differentiated) and the wall fix-ups at the instant a particle reaches a
-wall (the branch taken is differentiated, as above). Coincident
+forward pass is differentiated), the wall fix-ups at the instant a particle reaches a
+wall (the branch taken is differentiated, as above), and the drag's switch-off where an
+object particle has no gas neighbour left (``S_o = 0``; ``u_o`` is then undefined and the
+drag jumps to 0: an object leaving the gas in open space). Coincident
 particles are harmless: ``G(r) x_ij`` is differentiable at ``x_ij = 0`` (the ``G'(r)/r``
 factor is multiplied by two factors of ``x_ij``), and its term is taken as its limit 0.
 """
@@ -51,7 +58,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .forces import accelerations, density, xsph_correction
+from .forces import _drag_pairs, accelerations, density, has_drag, xsph_correction
 from .kernels import grad_factor, w_scalar
 from .model import SPHParams
 from .neighbours import neighbour_pairs
@@ -72,12 +79,14 @@ def _dgrad_over_r(r, h):
 
 
 @njit(cache=True)
-def _xsph_bwd(x, v1, m, rho, kind, pi, pj, h, eps, gdv, gx, gv1, grho):
+def _xsph_bwd(x, v1, m, rho, kind, pi, pj, h, eps, gas_only, gdv, gx, gv1, grho):
     """Back-propagate the XSPH cotangent ``gdv``; adds to ``gx``, ``gv1``, ``grho``."""
     for k in range(pi.shape[0]):
         i = pi[k]
         j = pj[k]
         if not (kind[i] == 0 or kind[j] == 0):
+            continue
+        if gas_only and (kind[i] != 0 or kind[j] != 0):
             continue
         d0 = x[i, 0] - x[j, 0]
         d1 = x[i, 1] - x[j, 1]
@@ -188,6 +197,88 @@ def _accel_bwd(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta, 
         rg = (ri / rho0) ** gamma
         dq = p0 * gamma * rg / (ri * ri * ri) - 2.0 * p0 * (rg - 1.0) / (ri * ri * ri)
         grho[i] += gpr[i] * dq
+
+
+@njit(cache=True)
+def _drag_bwd(x, v, m, kind, pi, pj, h, kd, ga, gx, gv):
+    """Back-propagate the acceleration cotangent ``ga`` through the object drag and its gas
+    reactions (forward: :func:`featherfall.sph.forces._drag`); adds to ``gx``, ``gv``."""
+    n = x.shape[0]
+    po, pg = _drag_pairs(kind, pi, pj, kd)
+    npr = po.shape[0]
+    if npr == 0:
+        return
+    S = np.zeros(n)
+    U = np.zeros((n, 3))
+    B = np.zeros((n, 3))   # sum_g (m_o / m_g) W_og ga_g
+    W = np.empty(npr)
+    for k in range(npr):
+        i = po[k]
+        j = pg[k]
+        d0 = x[i, 0] - x[j, 0]
+        d1 = x[i, 1] - x[j, 1]
+        d2 = x[i, 2] - x[j, 2]
+        w = w_scalar(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), h)
+        W[k] = w
+        S[i] += w
+        r = m[i] / m[j] * w
+        for c in range(3):
+            U[i, c] += w * v[j, c]
+            B[i, c] += r * ga[j, c]
+    F = np.zeros((n, 3))    # drag D_o
+    u = np.zeros((n, 3))    # Shepard air velocity
+    gU = np.zeros((n, 3))   # dL/dU_o = gw_o / S_o
+    gSd = np.zeros(n)       # direct dL/dS_o of the reactions, (D_o . B_o) / S_o^2
+    for i in range(n):
+        if kind[i] == 0 or S[i] <= 0.0:
+            continue
+        k_o = kd[kind[i]]
+        si = S[i]
+        w0 = U[i, 0] / si - v[i, 0]
+        w1 = U[i, 1] / si - v[i, 1]
+        w2 = U[i, 2] / si - v[i, 2]
+        aw = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        F[i, 0] = k_o * aw * w0
+        F[i, 1] = k_o * aw * w1
+        F[i, 2] = k_o * aw * w2
+        for c in range(3):
+            u[i, c] = U[i, c] / si
+        gSd[i] = (F[i, 0] * B[i, 0] + F[i, 1] * B[i, 1] + F[i, 2] * B[i, 2]) / (si * si)
+        if aw == 0.0:
+            continue
+        c0 = ga[i, 0] - B[i, 0] / si   # dL/dD_o
+        c1 = ga[i, 1] - B[i, 1] / si
+        c2 = ga[i, 2] - B[i, 2] / si
+        wc = (w0 * c0 + w1 * c1 + w2 * c2) / aw
+        g0 = k_o * (aw * c0 + wc * w0)   # dL/dw_o
+        g1 = k_o * (aw * c1 + wc * w1)
+        g2 = k_o * (aw * c2 + wc * w2)
+        gv[i, 0] -= g0
+        gv[i, 1] -= g1
+        gv[i, 2] -= g2
+        gU[i, 0] = g0 / si
+        gU[i, 1] = g1 / si
+        gU[i, 2] = g2 / si
+    for k in range(npr):
+        i = po[k]
+        j = pg[k]
+        if S[i] <= 0.0:
+            continue
+        d0 = x[i, 0] - x[j, 0]
+        d1 = x[i, 1] - x[j, 1]
+        d2 = x[i, 2] - x[j, 2]
+        r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        gwk = gSd[i] - m[i] / m[j] * (ga[j, 0] * F[i, 0] + ga[j, 1] * F[i, 1] + ga[j, 2] * F[i, 2]) / S[i]
+        for c in range(3):
+            gwk += gU[i, c] * (v[j, c] - u[i, c])
+            gv[j, c] += W[k] * gU[i, c]
+        f = gwk * grad_factor(r, h)
+        gx[i, 0] += f * d0
+        gx[i, 1] += f * d1
+        gx[i, 2] += f * d2
+        gx[j, 0] -= f * d0
+        gx[j, 1] -= f * d1
+        gx[j, 2] -= f * d2
 
 
 @njit(cache=True)
@@ -414,7 +505,7 @@ def _step_vjp(x, v, m, kind, p, dt, pairs, external, gx1, gv1, ghosts=None):
     gv1_tot = pad(gv1 + gw)
     gdv = pad(gw)
     grho = np.zeros(N)
-    _xsph_bwd(X, V1, M, rho, K, pi, pj, p.h, p.epsilon_xsph, gdv, gx, gv1_tot, grho)
+    _xsph_bwd(X, V1, M, rho, K, pi, pj, p.h, p.epsilon_xsph, not p.xsph_objects, gdv, gx, gv1_tot, grho)
     g_v1 = gv1_tot[:n].copy()
     if ghosts is not None:
         src, flip, _ = ghosts
@@ -424,6 +515,8 @@ def _step_vjp(x, v, m, kind, p, dt, pairs, external, gx1, gv1, ghosts=None):
     ga = pad(dt * gpre)
     _accel_bwd(X, V, M, rho, K, pi, pj, p.h, p.rho0, p.p0, p.gamma, p.c0, p.alpha, p.beta,
                ga, gx, gv, grho)
+    if p.drag and has_drag(p, K):
+        _drag_bwd(X, V, M, K, pi, pj, p.h, p.drag_by_kind(), ga, gx, gv)
     if ghosts is not None:
         # ghost densities are copies of their sources' (their own sums are discarded)
         _scatter_add(grho[:n], src, grho[n:])

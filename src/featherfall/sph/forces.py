@@ -7,6 +7,16 @@ not touch directly (paper section 2), and pairs inside one object are held by
 the rigid projection instead. Every sum loops once over the pair list and
 adds the ``i`` and ``j`` contributions together (serial, atomic-free); forces
 are equal and opposite, so internal forces conserve linear momentum.
+
+Object drag (``SPHParams.drag``): each object particle ``i`` with coefficient
+``k_d > 0`` feels the quadratic drag ``k_d |w_i| w_i`` of its slip
+``w_i = u_i - v_i`` against the Shepard-interpolated air velocity
+``u_i = sum_j W_ij v_j / S_i``, ``S_i = sum_j W_ij`` over its gas neighbours
+(none if ``S_i = 0``), and each of those gas neighbours the reaction
+``-(m_i / m_j) k_d |w_i| w_i W_ij / S_i``, which again conserves momentum
+exactly. Its kernel first picks the object-gas pairs out of the pair list
+(a pass reading only ``kind``), then sums ``S``, ``U`` over them, applies the
+drag and scatters the reactions.
 """
 
 from __future__ import annotations
@@ -80,13 +90,96 @@ def _accel(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta):
 
 
 @njit(cache=True)
-def _xsph(x, v, m, rho, kind, pi, pj, h, eps):
+def _drag_pairs(kind, pi, pj, kd):
+    """Object-gas pairs with drag: ``(o, g)`` int64, the object and gas index of each."""
+    npairs = pi.shape[0]
+    o = np.empty(npairs, dtype=np.int64)
+    g = np.empty(npairs, dtype=np.int64)
+    c = 0
+    for k in range(npairs):
+        i = pi[k]
+        j = pj[k]
+        ki = kind[i]
+        kj = kind[j]
+        if kj == 0 and ki > 0:
+            if kd[ki] > 0.0:
+                o[c] = i
+                g[c] = j
+                c += 1
+        elif ki == 0 and kj > 0:
+            if kd[kj] > 0.0:
+                o[c] = j
+                g[c] = i
+                c += 1
+    return o[:c].copy(), g[:c].copy()
+
+
+@njit(cache=True)
+def _drag(x, v, m, kind, pi, pj, h, kd, a):
+    """Add the object drag and its gas reactions to ``a`` (in place)."""
+    n = x.shape[0]
+    po, pg = _drag_pairs(kind, pi, pj, kd)
+    npr = po.shape[0]
+    if npr == 0:
+        return
+    S = np.zeros(n)
+    U = np.zeros((n, 3))
+    W = np.empty(npr)
+    for k in range(npr):
+        i = po[k]
+        j = pg[k]
+        d0 = x[i, 0] - x[j, 0]
+        d1 = x[i, 1] - x[j, 1]
+        d2 = x[i, 2] - x[j, 2]
+        w = w_scalar(np.sqrt(d0 * d0 + d1 * d1 + d2 * d2), h)
+        W[k] = w
+        S[i] += w
+        U[i, 0] += w * v[j, 0]
+        U[i, 1] += w * v[j, 1]
+        U[i, 2] += w * v[j, 2]
+    F = np.zeros((n, 3))  # drag acceleration of each object particle
+    for i in range(n):
+        if kind[i] == 0 or S[i] <= 0.0:
+            continue
+        w0 = U[i, 0] / S[i] - v[i, 0]
+        w1 = U[i, 1] / S[i] - v[i, 1]
+        w2 = U[i, 2] / S[i] - v[i, 2]
+        f = kd[kind[i]] * np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        F[i, 0] = f * w0
+        F[i, 1] = f * w1
+        F[i, 2] = f * w2
+        a[i, 0] += F[i, 0]
+        a[i, 1] += F[i, 1]
+        a[i, 2] += F[i, 2]
+    for k in range(npr):
+        i = po[k]
+        j = pg[k]
+        if W[k] == 0.0:
+            continue
+        s = m[i] / m[j] * W[k] / S[i]
+        a[j, 0] -= s * F[i, 0]
+        a[j, 1] -= s * F[i, 1]
+        a[j, 2] -= s * F[i, 2]
+
+
+def has_drag(p: SPHParams, kind) -> bool:
+    """Whether any particle of ``kind`` has a positive drag coefficient in ``p``."""
+    if not p.drag or max(p.drag) <= 0.0:
+        return False
+    kd = p.drag_by_kind()
+    return bool(np.any(kd[np.asarray(kind, dtype=np.int64)] > 0.0))
+
+
+@njit(cache=True)
+def _xsph(x, v, m, rho, kind, pi, pj, h, eps, gas_only):
     n = x.shape[0]
     dv = np.zeros((n, 3))
     for k in range(pi.shape[0]):
         i = pi[k]
         j = pj[k]
         if not _interacts(kind[i], kind[j]):
+            continue
+        if gas_only and (kind[i] != 0 or kind[j] != 0):
             continue
         d0 = x[i, 0] - x[j, 0]
         d1 = x[i, 1] - x[j, 1]
@@ -168,7 +261,9 @@ def accelerations(x, v, m, rho, pairs, p: SPHParams, external=None, kind=None):
     ``v_ij . x_ij < 0`` (approaching), else 0;
     ``mu_ij = h v_ij . x_ij / (|x_ij|^2 + 0.01 h^2)``, ``v_ij = v_i - v_j``,
     ``x_ij = x_i - x_j`` (the paper's ``v_j - v_i`` convention gives the same
-    product sign rule), ``rho_bar_ij = (rho_i + rho_j)/2``.
+    product sign rule), ``rho_bar_ij = (rho_i + rho_j)/2``. With
+    ``p.drag`` set, the object drag and its gas reactions of the module
+    docstring (:class:`SPHParams` ``drag``) are added as well.
 
     Parameters
     ----------
@@ -191,6 +286,8 @@ def accelerations(x, v, m, rho, pairs, p: SPHParams, external=None, kind=None):
     if n and rho.min() <= 0:
         raise ValueError("densities rho must be positive")
     a = _accel(x, v, m, rho, kind, pi, pj, p.h, p.rho0, p.p0, p.gamma, p.c0, p.alpha, p.beta)
+    if p.drag and has_drag(p, kind):
+        _drag(x, v, m, kind, pi, pj, p.h, p.drag_by_kind(), a)
     if external is not None:
         a += _vec_n("external", external, n, 3)
     obj = kind > 0
@@ -210,4 +307,4 @@ def xsph_correction(x, v, m, rho, pairs, p: SPHParams, kind=None):
     v = _vec_n("v", v, n, 3)
     m = _vec_n("m", m, n)
     rho = _vec_n("rho", rho, n)
-    return _xsph(x, v, m, rho, kind, pi, pj, p.h, p.epsilon_xsph)
+    return _xsph(x, v, m, rho, kind, pi, pj, p.h, p.epsilon_xsph, not p.xsph_objects)

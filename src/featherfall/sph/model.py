@@ -48,6 +48,11 @@ class SPHParams:
     beta : quadratic (shock) term of the viscosity. Default 0: at Mach <= 0.1
         there are no shocks.
     epsilon_xsph : XSPH factor of Eq. 10. Default 0.5 (Monaghan's value).
+    xsph_objects : whether XSPH also smooths object particles against the gas (Eq. 10 over
+        all pairs). Default True. The optimisation sets False: XSPH then runs over gas pairs
+        only and an object drifts with its own velocity, its coupling to the air being the
+        SPH forces and the drag; with it, a leaf moving through still air at speed v drifts
+        at about v/2, a position error the E_x term then has to absorb (docs/design.md).
     substeps : substeps per frame. Default 12: the CFL condition
         ``dt <= 0.25 h / (c0 + v_max)`` with the defaults gives
         dt <= 2.81 ms, and 1/30 s / 12 = 2.78 ms. Use :meth:`for_spacing` to
@@ -61,6 +66,22 @@ class SPHParams:
     v_max : flow speed bound used by the CFL check, m/s. Default 3.
     box : ``None`` (open space) or ``(lower (3,), upper (3,))`` in m: a closed
         box with mirror-particle walls (see :mod:`featherfall.sph.step`).
+    drag : per-object quadratic drag coefficients ``k_d``, 1/m (tuple of finite
+        floats >= 0; entry ``k - 1`` for particles of ``kind == k``; objects
+        beyond the tuple's length get 0). Default ``()``: no drag, bit-identical
+        to the model without the term. The SPH pressure and viscosity alone
+        couple an object far too weakly to the coarse gas (a 2 g leaf falls at
+        4 m/s and still speeding up after 1.5 s, instead of ~1.2 m/s), so each object particle ``i`` with
+        ``k_d > 0`` also feels ``a_i += k_d |w_i| w_i``, ``w_i = u_i - v_i``,
+        where ``u_i = sum_j W_ij v_j / S_i``, ``S_i = sum_j W_ij`` is the
+        Shepard-interpolated air velocity over its gas neighbours ``j``
+        (mirror ghosts included); nothing if ``S_i = 0``. Each gas neighbour
+        gets the opposite reaction ``a_j -= (m_i / m_j) k_d |w_i| w_i W_ij / S_i``,
+        so momentum is conserved. ``k_d = g / V_t^2 = rho_air c_d A / (2 m)``
+        for an object of still-air terminal speed ``V_t``; see
+        :meth:`drag_coefficient`. Near ``V_t`` the velocity relaxes in
+        ``V_t / (2 g)``, as in the tracer model of
+        :mod:`featherfall.database.trace` (leaf 1.2 m/s, feather 0.6 m/s).
     """
 
     h: float = 1.3 * DEFAULT_SPACING
@@ -70,11 +91,13 @@ class SPHParams:
     alpha: float = 0.1
     beta: float = 0.0
     epsilon_xsph: float = 0.5
+    xsph_objects: bool = True
     substeps: int = 12
     gravity: tuple = (0.0, -9.81, 0.0)
     dt_frame: float = 1.0 / 30.0
     v_max: float = 3.0
     box: tuple | None = None
+    drag: tuple = ()
 
     def __post_init__(self):
         for name in ("h", "rho0", "c0", "gamma", "dt_frame"):
@@ -99,6 +122,17 @@ class SPHParams:
             if np.any(hi <= lo):
                 raise ValueError(f"SPHParams.box upper {hi} must exceed lower {lo} on every axis")
             object.__setattr__(self, "box", (tuple(lo.tolist()), tuple(hi.tolist())))
+        try:
+            drag = tuple(self.drag)
+        except TypeError:
+            raise ValueError(f"SPHParams.drag must be a sequence of coefficients (1/m), got {self.drag!r}") from None
+        if isinstance(self.drag, (str, bytes)) or len(drag) > 127:
+            raise ValueError(f"SPHParams.drag must be a sequence of at most 127 coefficients (1/m), got {self.drag!r}")
+        for k, val in enumerate(drag):
+            if (isinstance(val, (bool, np.bool_)) or not isinstance(val, (int, float, np.integer, np.floating))
+                    or not math.isfinite(val) or val < 0):
+                raise ValueError(f"SPHParams.drag[{k}] must be a finite number >= 0 (1/m), got {val!r}")
+        object.__setattr__(self, "drag", tuple(float(c) for c in drag))
         dt = self.dt_frame / self.substeps
         if dt > self.dt_limit() * (1 + 1e-9):
             raise ValueError(
@@ -117,13 +151,46 @@ class SPHParams:
         return 2.0 * self.h
 
     def dt_limit(self) -> float:
-        """Largest stable substep, s: min of CFL ``0.25 h/(c0+v_max)`` and
-        viscous ``0.125 h^2/nu`` with ``nu = alpha h c0 / 10``."""
+        """Largest stable substep, s: min of CFL ``0.25 h/(c0+v_max)``,
+        viscous ``0.125 h^2/nu`` with ``nu = alpha h c0 / 10`` and, when any
+        drag coefficient is > 0, the drag limit
+        ``0.5 / (k_max (v_max + V_t,min))`` with ``k_max = max(drag)`` and
+        ``V_t,min = sqrt(|g| / k_max)``: explicit Euler on the local
+        linearisation of ``k |w| w``, whose rate is ``2 k |w|``, with the slip
+        ``|w|`` bounded by the flow speed plus the smallest terminal speed;
+        half the Euler stability bound ``dt <= 2 / rate``, i.e.
+        ``dt * rate <= 1``, so the slip relaxes without overshoot."""
         dt = 0.25 * self.h / (self.c0 + self.v_max)
         if self.alpha > 0:
             nu = self.alpha * self.h * self.c0 / 10.0
             dt = min(dt, 0.125 * self.h**2 / nu)
+        kmax = max(self.drag, default=0.0)
+        if kmax > 0:
+            vt = math.sqrt(math.sqrt(sum(c * c for c in self.gravity)) / kmax)
+            slip = self.v_max + vt
+            if slip > 0:
+                dt = min(dt, 0.5 / (kmax * slip))
         return dt
+
+    @staticmethod
+    def drag_coefficient(terminal_speed: float, g: float = 9.81) -> float:
+        """Quadratic drag coefficient ``k_d = g / V_t^2`` (1/m) of an object whose
+        still-air terminal speed is ``terminal_speed`` (m/s, > 0); ``g`` in m/s^2
+        (> 0). E.g. a leaf, ``V_t = 1.2`` m/s: ``k_d = 6.81`` 1/m."""
+        vt = float(terminal_speed)
+        g = float(g)
+        if not math.isfinite(vt) or vt <= 0:
+            raise ValueError(f"terminal_speed must be a finite positive speed (m/s), got {terminal_speed!r}")
+        if not math.isfinite(g) or g <= 0:
+            raise ValueError(f"g must be a finite positive acceleration (m/s^2), got {g!r}")
+        return g / (vt * vt)
+
+    def drag_by_kind(self) -> np.ndarray:
+        """(128,) float64: the drag coefficient of each ``kind`` (index 0, gas, and
+        objects beyond :attr:`drag` get 0)."""
+        out = np.zeros(128)
+        out[1:1 + len(self.drag)] = self.drag
+        return out
 
     def min_substeps(self) -> int:
         """Smallest substep count per frame satisfying :meth:`dt_limit`."""
@@ -133,7 +200,9 @@ class SPHParams:
     def for_spacing(cls, spacing: float, v_max: float = 3.0, h_factor: float = 1.3,
                     mach: float = 0.1, **kw) -> "SPHParams":
         """Parameters derived from a gas particle spacing (m): ``h = h_factor*spacing``,
-        ``c0 = v_max / mach``, substeps from :meth:`min_substeps`."""
+        ``c0 = v_max / mach``, substeps from :meth:`min_substeps` (which honours every
+        limit of :meth:`dt_limit`, the drag limit included). Other keywords (``box``,
+        ``drag``, ``gravity``, ...) are passed to the constructor."""
         spacing = float(spacing)
         if not math.isfinite(spacing) or spacing <= 0:
             raise ValueError(f"spacing must be a finite positive length, got {spacing!r}")

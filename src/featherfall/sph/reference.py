@@ -66,10 +66,36 @@ def accelerations_np(x, v, m, rho, pairs, p: SPHParams, external=None, kind=None
     visc = np.where(vx < 0, (-p.alpha * p.c0 * mu + p.beta * mu**2) / (0.5 * (rho[pi] + rho[pj])), 0.0)
     s = (pr[pi] + pr[pj] + visc)[:, None] * gw
     a = -_scatter(pi, m[pj, None] * s, n) + _scatter(pj, m[pi, None] * s, n)
+    if p.drag:
+        a = a + drag_np(x, v, m, pairs, p, kind)
     if external is not None:
         a = a + external
     a[kind > 0] += np.asarray(p.gravity)
     return a
+
+
+def drag_np(x, v, m, pairs, p: SPHParams, kind):
+    """Object drag with its gas reactions (see :class:`featherfall.sph.SPHParams` ``drag``);
+    (n, 3) m/s^2."""
+    n = len(x)
+    kd = p.drag_by_kind()[np.asarray(kind, dtype=np.int64)]
+    pi, pj = (np.asarray(a, dtype=np.int64) for a in pairs)
+    og = (kind[pi] > 0) & (kind[pj] == 0)
+    go = (kind[pi] == 0) & (kind[pj] > 0)
+    o = np.concatenate([pi[og], pj[go]])
+    g = np.concatenate([pj[og], pi[go]])
+    keep = kd[o] > 0
+    o, g = o[keep], g[keep]
+    w = kernel(np.linalg.norm(x[o] - x[g], axis=1), p.h)
+    S = np.bincount(o, weights=w, minlength=n)
+    U = _scatter(o, w[:, None] * v[g], n)
+    has = (kind > 0) & (S > 0)
+    F = np.zeros((n, 3))
+    slip = U[has] / S[has, None] - v[has]
+    F[has] = kd[has, None] * np.linalg.norm(slip, axis=1, keepdims=True) * slip
+    Ssafe = np.where(S > 0, S, 1.0)
+    react = -(m[o] / m[g] * w / Ssafe[o])[:, None] * F[o]
+    return F + _scatter(g, react, n)
 
 
 def xsph_np(x, v, m, rho, pairs, p: SPHParams, kind=None):
@@ -77,6 +103,9 @@ def xsph_np(x, v, m, rho, pairs, p: SPHParams, kind=None):
     n = len(x)
     kind = np.zeros(n, np.int8) if kind is None else np.asarray(kind)
     pi, pj = _active(pairs, kind)
+    if not p.xsph_objects:
+        keep = (kind[pi] == 0) & (kind[pj] == 0)
+        pi, pj = pi[keep], pj[keep]
     w = kernel(np.linalg.norm(x[pi] - x[pj], axis=1), p.h)
     s = (p.epsilon_xsph * w / (0.5 * (rho[pi] + rho[pj])))[:, None] * (v[pj] - v[pi])
     return _scatter(pi, m[pj, None] * s, n) - _scatter(pj, m[pi, None] * s, n)

@@ -10,6 +10,13 @@ It is first order, explicit, needs one force evaluation per substep and maps
 (x, v) at one substep to the next as a plain function, which keeps the later
 derivative of the spacetime residuals simple.
 
+Object drag (``SPHParams.drag``, off by default): ``a`` also holds, for each
+object particle, the quadratic drag ``k_d |w| w`` of its slip ``w`` against
+the Shepard-interpolated velocity of its gas neighbours, and on those gas
+neighbours the opposite reaction (:mod:`featherfall.sph.forces`). It enters
+the kick like every other acceleration, so the rigid averaging below turns
+the per-particle drags into the cluster's mass-weighted mean drag.
+
 Rigid objects: translation only. After the kick, every particle of object k
 gets the mass-weighted mean velocity of its cluster (this conserves the
 cluster's momentum exactly), and the drift moves all of them by the same
@@ -22,7 +29,11 @@ evaluation every particle within the support ``2 h`` of a wall is reflected
 across it (and across pairs and triples of walls near edges and corners),
 with the normal velocity component negated (free slip). Ghosts carry the
 source's mass, kind and density; they contribute to density, pressure,
-viscosity and XSPH of real particles, and are then dropped. A gas lattice
+viscosity, drag and XSPH of real particles, and are then dropped (a ghost
+gas particle's share of an object's drag reaction is discarded with it; a
+ghost object particle near a wall drags the real gas around it like its
+source does, the mirror image of the object's wake, which cancels the normal
+flow its source pushes into the wall). A gas lattice
 offset by half a spacing from the walls is continued exactly by its mirror
 images, so a gas at rest in the box stays at rest. After the drift, a gas
 particle that crossed a wall is reflected back with its normal velocity

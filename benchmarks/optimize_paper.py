@@ -1,0 +1,81 @@
+"""Benchmark: the paper-scale spacetime optimisation (§7, Fig. 6) end to end.
+
+    python benchmarks/optimize_paper.py [--outer 3] [--iterations 2] [--window 30] [--out DIR]
+
+Scene ``scenes/letters25.toml``: 25 leaves of 5 particles (125 object particles) with 2744 gas
+particles (the paper: 2500 + 125), 300 frames, falling to spell "HI" on the ground.  Plans the
+scene, then runs ``featherfall optimize``'s own code path (``run_optimisation``) and prints one
+JSON line with: wall time, peak memory, iterations, E and each term before and after, the SPH
+residual drop (E_x and E_v together, as weighted in E), every keyframe error, how far objects
+moved from their planned paths (max and mean), and the group coherence before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from featherfall.planning import plan_scene, write_plan
+from featherfall.scene import load_scene
+from featherfall.spacetime.run import run_optimisation
+from featherfall.spacetime.solver import OptimiseOptions
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--outer", type=int, default=3)
+    ap.add_argument("--iterations", type=int, default=2)
+    ap.add_argument("--window", type=int, default=30)
+    ap.add_argument("--method", default="lbfgs")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    scene = load_scene(ROOT / "scenes" / "letters25.toml")
+    out = args.out or Path(tempfile.mkdtemp(prefix="ff-paper-"))
+    t0 = time.perf_counter()
+    npz, _ = write_plan(plan_scene(scene, workers=2), out)
+    t_plan = time.perf_counter() - t0
+    opts = OptimiseOptions(method=args.method, outer=args.outer, iterations=args.iterations, window=args.window)
+
+    def progress(d):
+        print(f"  {time.perf_counter() - t0:7.1f} s  pass {d['outer'] + 1}  iteration {d['iteration']}  "
+              f"E {d['cost']:.5g}  (E_x {d['E_x']:.4g}  E_v {d['E_v']:.4g}  E_c {d['E_c']:.4g})", flush=True)
+
+    t1 = time.perf_counter()
+    sec = run_optimisation(scene, npz, out, opts, progress=progress)
+    wall = time.perf_counter() - t1
+    c1 = scene.fps ** 2  # E_x's weight (OptimiseOptions.c1 = None: 1/dt²)
+    before, after = sec["terms"][0], sec["terms"][-1]
+    sph_before = c1 * before["E_x"] + before["E_v"]
+    sph_after = c1 * after["E_x"] + after["E_v"]
+    with np.load(out / "optimized.npz") as z, np.load(npz) as p:
+        moved = np.linalg.norm(z["positions"] - p["positions"], axis=2)
+    keyframes = [{"object": c["object"], "frame": c["frame"], "error": c["error"], "radius": c["radius"]}
+                 for c in sec["constraints"] if c["kind"] == "position" and not c["is_start"]]
+    print(json.dumps({
+        "case": "optimize_paper", "out": str(out), "plan_seconds": t_plan, "optimize_seconds": wall,
+        "peak_memory_bytes": int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024,
+        "particles": sec["particles"], "sph": sec["sph"], "iterations": sec["iterations"],
+        "passes": len(sec["pass_starts"]), "E_before": sec["cost"][0], "E_after": sec["cost"][-1],
+        "terms_before": before, "terms_after": after, "sph_residual_before": sph_before,
+        "sph_residual_after": sph_after, "sph_residual_drop": sph_before / max(sph_after, 1e-300),
+        "max_constraint_error": sec["max_constraint_error"],
+        "keyframe_error_max": max((k["error"] for k in keyframes), default=0.0),
+        "keyframes": keyframes, "moved_from_plan_max_m": float(moved.max()),
+        "moved_from_plan_mean_m": float(moved.mean()), "coherence_before": sec["coherence_before"],
+        "coherence_after": sec["coherence_after"], "vortices": len(sec["vortices"]),
+        "wind": sec.get("wind"), "accepted_rollouts": sec["accepted_rollouts"],
+        "rejected_steps": sec["rejected_steps"], "notes": sec["notes"], "nproc": os.cpu_count(),
+    }), flush=True)
+
+
+if __name__ == "__main__":
+    main()
