@@ -359,7 +359,7 @@ BAD = [
     ("style unknown", _set(["scene", "style"], "dandelion"), "scene.style: unknown style 'dandelion'"),
     ("model unknown", _set(["object", 0, "model"], "pigeon"), "object[0].model: 'pigeon' is neither a built-in"),
     ("model missing obj", _set(["object", 0, "model"], "nowhere/quill.obj"), "object[0].model: 'nowhere/quill.obj'"),
-    ("group model", _set(["group", 0, "model"], "maple"), "group[0].model: 'maple' is neither"),
+    ("group model", _set(["group", 0, "model"], "oak"), "group[0].model: 'oak' is neither"),
     ("mass zero", _set(["object", 0, "mass"], 0), "object[0].mass: must be greater than 0"),
     ("size negative", _set(["object", 1, "size"], -0.1), "object[1].size: must be greater than 0"),
     ("group size zero", _set(["group", 0, "size"], 0.0), "group[0].size: must be greater than 0"),

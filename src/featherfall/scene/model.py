@@ -21,7 +21,7 @@ from ..geometry import Box, Cylinder
 
 SCENE_FORMAT_VERSION = 1
 
-BUILTIN_MODELS = ("feather", "leaf")
+BUILTIN_MODELS = ("feather", "leaf", "maple")
 
 ConstraintKind = Literal["position", "velocity", "path"]
 _KIND_ORDER = {"position": 0, "velocity": 1, "path": 2}
@@ -50,7 +50,7 @@ class SceneObject:
 
     start_position, start_velocity: (3,) float64, metres and metres/second,
     the object's state at ``start_frame`` (exact).  ``model`` is ``"feather"``,
-    ``"leaf"`` or the absolute path of an ``.obj`` mesh.  ``size`` is the
+    ``"leaf"``, ``"maple"`` or the absolute path of an ``.obj`` mesh.  ``size`` is the
     longest extent in metres; ``clearance`` (size / 2) is the distance its
     centre keeps from obstacles.  ``group`` names the ``[[group]]`` that
     spawned it, if any.
