@@ -69,6 +69,9 @@ class OptimiseOptions:
     wind_smoothness: float = 1e-3
     max_backtracks: int = 20
     rollout: bool = False
+    path_radius: float = 0.02  # planned path's ball radius in the first pass, m (§5)
+    path_growth: float = 2.0  # its growth per pass
+    path_drop: float = 0.5  # dropped once larger than this, m
     rollout_impulse: bool = True
     blowup_speed: float = 50.0
 
@@ -443,7 +446,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     hard = problem.constraints
     X, V = hard.project(X, V)
     F = len(X)
-    influence = PathInfluence(problem.planned)
+    influence = PathInfluence(problem.planned, opts.path_radius, opts.path_growth, opts.path_drop)
     pinned = {(b.object, b.frame) for b in hard.balls if b.kind == "position"}
     cost, terms, cerr = [], [], []
     vortices: list[SpacetimeVortex] = []
