@@ -24,9 +24,11 @@ demo: setup
 	  echo "  planned $$s: $(OUT)/$$s/plan.png  $(OUT)/$$s/plan.npz  $(OUT)/$$s/report.json"; done
 
 test: setup
+	@bash scripts/setup_node_tools.sh
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 test-all: setup
+	@bash scripts/setup_node_tools.sh
 	$(PY) -m pytest -q -m "" $(PYTEST_ARGS)
 
 bench-setup: setup

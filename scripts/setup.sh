@@ -43,5 +43,6 @@ fi
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check -r "$LOCK"
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e .
+bash scripts/setup_node_tools.sh
 touch "$STAMP"
 echo "setup: $VENV ready ($("$VENV/bin/python" --version))"
