@@ -11,17 +11,14 @@ setup:
 
 demo: setup
 	@mkdir -p $(OUT)
-	$(VENV)/bin/featherfall build-db --preset tiny --out $(OUT)/tiny.npz --workers 2
-	$(VENV)/bin/featherfall db-info $(OUT)/tiny.npz
-	$(VENV)/bin/featherfall plot-db $(OUT)/tiny.npz --out $(OUT)/trajectories.png
-	@for s in two_constraints helix maze; do \
-	  $(VENV)/bin/featherfall plan scenes/$$s.toml --out $(OUT)/$$s || exit $$?; done
+	$(VENV)/bin/featherfall run scenes/maze.toml --out $(OUT)/maze --gas-spacing 0.5 --outer 1 --iterations 3
 	@echo
-	@echo "demo outputs:"
-	@echo "  tiny database:          $(OUT)/tiny.npz  (featherfall db-info $(OUT)/tiny.npz --json)"
-	@echo "  traced trajectories:    $(OUT)/trajectories.png  (red = vortex, blue = laminar)"
-	@for s in two_constraints helix maze; do \
-	  echo "  planned $$s: $(OUT)/$$s/plan.png  $(OUT)/$$s/plan.npz  $(OUT)/$$s/report.json"; done
+	@echo "demo outputs (the maze scene, paper Fig. 5, every stage):"
+	@echo "  video:        $(OUT)/maze/preview.mp4   (contact sheet: $(OUT)/maze/contact_sheet.png)"
+	@echo "  USD:          $(OUT)/maze/animation.usdc"
+	@echo "  glTF binary:  $(OUT)/maze/animation.glb"
+	@echo "  paths:        $(OUT)/maze/plan.png  $(OUT)/maze/trajectories.png"
+	@echo "  every stage's report: $(OUT)/maze/report.json  (rerun the command to resume; --from STAGE to redo)"
 
 test: setup
 	@bash scripts/setup_node_tools.sh

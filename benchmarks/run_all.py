@@ -14,6 +14,7 @@ CASES = [
     [sys.executable, str(HERE / "sph_step.py")],
     [sys.executable, str(HERE / "optimize_eval.py"), "--frames", "10"],
     [sys.executable, str(HERE / "plan_scenes.py")],
+    [sys.executable, str(HERE / "rotate_render.py")],
     [sys.executable, str(HERE / "build_db.py"), "--preset", "tiny", "--workers", "2", "--reference-workers", "0"],
     [sys.executable, str(HERE / "build_db.py"), "--preset", "default", "--workers", "2"],
 ]

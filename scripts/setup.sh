@@ -44,5 +44,6 @@ fi
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check -r "$LOCK"
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e .
 bash scripts/setup_node_tools.sh
+bash scripts/setup_system_gl.sh "$VENV/bin/python"
 touch "$STAMP"
 echo "setup: $VENV ready ($("$VENV/bin/python" --version))"

@@ -271,6 +271,154 @@ def optimize_cmd(
         raise typer.Exit(130)
 
 
+@app.command("rotate")
+def rotate_cmd(
+    scene: Path = typer.Argument(..., help="Scene file (.toml)."),
+    in_path: Path = typer.Option(..., "--in", help="The path to rotate along (DIR/optimized.npz, plan layout)."),
+    out: Path = typer.Option(..., "--out", help="Output folder: animation.npz, report.json (rotation)."),
+    mode: str = typer.Option("paper", help="paper (§6 rasterised drag torque) | quasi-steady (thin-plate model)"),
+    seed: Optional[int] = typer.Option(None, help="Seed of the built-in models (default: the scene's)."),
+) -> None:
+    """Orient every object along its path from air loads on its mesh (§6); translation unchanged."""
+    from .planning import PlanFileError, read_plan
+    from .rotation import MODES
+    from .rotation.run import rotate_animation
+    from .scene import SceneError, load_scene
+
+    if mode not in MODES:
+        _fail(f"--mode: must be one of {' | '.join(MODES)}, got {mode!r}")
+    try:
+        sc = load_scene(scene)
+    except SceneError as exc:
+        _fail(str(exc))
+    if out.exists() and not out.is_dir():
+        _fail(f"--out {out}: exists and is not a folder")
+    try:
+        read_plan(in_path, sc)
+        sec = rotate_animation(sc, in_path, out, mode=mode, seed=seed)
+    except (PlanFileError, ValueError) as exc:
+        _fail(" ".join(str(exc).split()))
+    fastest = max(sec["objects"], key=lambda o: o["max_angular_speed_rad_s"])
+    typer.echo(f"wrote {out / 'animation.npz'}: {len(sec['objects'])} objects, mode {sec['mode']}, fastest turn "
+               f"{fastest['max_angular_speed_rad_s']:.2f} rad/s ({fastest['object']}), {sec['seconds']:.1f} s")
+
+
+@app.command("export")
+def export_cmd(
+    scene: Path = typer.Argument(..., help="Scene file (.toml)."),
+    in_path: Optional[Path] = typer.Option(None, "--in", help="Animation to export (plan layout; default: the first "
+                                                              "of DIR/animation.npz, optimized.npz, plan.npz)."),
+    out: Path = typer.Option(..., "--out", help="Output folder: animation.usdc (+ textures), animation.glb."),
+) -> None:
+    """Write the animation as USD (animation.usdc) and glTF binary (animation.glb) with textured models."""
+    from .export import write_exports
+    from .planning import PlanFileError
+    from .scene import SceneError, load_scene
+
+    try:
+        sc = load_scene(scene)
+    except SceneError as exc:
+        _fail(str(exc))
+    if out.exists() and not out.is_dir():
+        _fail(f"--out {out}: exists and is not a folder")
+    try:
+        paths = write_exports(out, sc, in_path)
+    except (PlanFileError, ValueError) as exc:
+        _fail(" ".join(str(exc).split()))
+    typer.echo(f"wrote {paths['usd']} and {paths['glb']}")
+
+
+@app.command("render")
+def render_cmd(
+    out: Path = typer.Argument(..., help="A run's output folder (preview.mp4, contact_sheet.png, trajectories.png)."),
+    scene: Optional[Path] = typer.Option(None, "--scene", help="Scene file (default: the one DIR/run.json records)."),
+    in_path: Optional[Path] = typer.Option(None, "--in", help="Animation (default: DIR/animation.npz, else "
+                                                              "optimized.npz, else plan.npz)."),
+    width: int = typer.Option(640, help="Pixels."),
+    height: int = typer.Option(360, help="Pixels."),
+) -> None:
+    """Redo the previews of a run: the video, the contact sheet and the trajectories picture."""
+    from .pipeline import recorded_scene
+    from .planning import PlanFileError
+    from .render import render_outputs
+    from .scene import SceneError, load_scene
+
+    if not out.is_dir():
+        _fail(f"{out}: not a folder")
+    scene = scene or recorded_scene(out)
+    if scene is None:
+        _fail(f"{out / 'run.json'}: no scene recorded; give --scene SCENE.toml")
+    try:
+        sc = load_scene(scene)
+    except SceneError as exc:
+        _fail(str(exc))
+    try:
+        info = render_outputs(out, sc, in_path, width=width, height=height)
+    except (PlanFileError, ValueError) as exc:
+        _fail(" ".join(str(exc).split()))
+    typer.echo(f"wrote {out / 'preview.mp4'} ({info['frames']} frames, {info['backend']} backend, "
+               f"{info['fps_rendered']:.0f} frames/s), {out / 'contact_sheet.png'}, {out / 'trajectories.png'}")
+
+
+@app.command("run")
+def run_cmd(
+    scene: Path = typer.Argument(..., help="Scene file (.toml)."),
+    out: Path = typer.Option(..., "--out", help="Output folder: every stage's files and report.json."),
+    from_stage: Optional[str] = typer.Option(None, "--from", help="Rerun from this stage: plan | optimize | rotate | "
+                                                                   "export | render."),
+    until: Optional[str] = typer.Option(None, "--until", help="Stop after this stage."),
+    db: Optional[Path] = typer.Option(None, "--db", help="Motion database (default: the shipped one of the style)."),
+    workers: int = typer.Option(1, help="Objects planned in parallel by this many processes."),
+    outer: int = typer.Option(3, help="Optimisation: alternations of force fitting and state optimisation."),
+    iterations: int = typer.Option(10, help="Optimisation: steps per window and pass."),
+    window: int = typer.Option(30, help="Optimisation: frames per window (0: all at once)."),
+    gas_spacing: float = typer.Option(4.0 / 14, help="Optimisation: gas particle spacing, m."),
+    particles_per_object: int = typer.Option(5, help="Optimisation: particles per object."),
+    mode: str = typer.Option("paper", help="Rotation: paper | quasi-steady."),
+    width: int = typer.Option(640, help="Preview width, pixels."),
+    height: int = typer.Option(360, help="Preview height, pixels."),
+) -> None:
+    """Run every stage in order — plan, optimize, rotate, export, render — keeping each stage's output;
+    a rerun resumes after the last finished stage (docs: featherfall.pipeline)."""
+    from .pipeline import STAGES, PipelineError, RunOptions, StageUI, run_pipeline
+    from .rotation import MODES
+
+    if mode not in MODES:
+        _fail(f"--mode: must be one of {' | '.join(MODES)}, got {mode!r}")
+    if workers < 1:
+        _fail(f"--workers: must be >= 1, got {workers}")
+    opts = RunOptions(db=str(db) if db else None, workers=workers, outer=outer, iterations=iterations,
+                      window=window, gas_spacing=gas_spacing, particles_per_object=particles_per_object,
+                      rotation_mode=mode, width=width, height=height)
+    try:
+        with _RichProgress() as prog:
+            def start(name, i, n):
+                prog.message(f"stage {i}/{n}: {name}")
+
+            def done(name, seconds, skipped):
+                prog.message(f"  {name}: {'up to date, skipped' if skipped else f'done in {seconds:.1f} s'}")
+
+            def show(info):
+                prog.message(f"  optimize: pass {info.get('outer', 0) + 1}, iteration {info['iteration']}: "
+                             f"E = {info['cost']:.6g} (E_x {info['E_x']:.3g}, E_v {info['E_v']:.3g}, "
+                             f"E_c {info['E_c']:.3g}), constraint error {info['constraint_error']:.2e}")
+
+            results = run_pipeline(scene, out, opts, start=from_stage, until=until,
+                                   ui=StageUI(start=start, message=prog.message, progress=show, done=done))
+    except PipelineError as exc:
+        _fail(" ".join(str(exc).split()))
+    except KeyboardInterrupt:
+        typer.echo(f"interrupted: finished stages are kept in {out}; rerun the same command to resume", err=True)
+        raise typer.Exit(130)
+    for stage in STAGES:
+        if stage in results:
+            r = results[stage]
+            typer.echo(f"{stage:9s} {r['status']:8s} {r['seconds']:7.1f} s  {r['summary']}")
+    typer.echo(f"outputs in {out}: " + ", ".join(f for f in ("plan.png", "preview.mp4", "animation.usdc",
+                                                               "animation.glb", "report.json")
+                                                 if (out / f).exists()))
+
+
 def main() -> None:  # pragma: no cover - entry point
     app()
 

@@ -8,7 +8,7 @@ from ..models import model_mesh
 from .gltf import write_glb
 from .usd import write_usd
 
-ANIMATION_CANDIDATES = ("optimized.npz", "animation.npz", "plan.npz")
+ANIMATION_CANDIDATES = ("animation.npz", "optimized.npz", "plan.npz")  # the latest stage first
 
 
 def _animation_file(out_dir: Path, animation_path) -> Path:
@@ -27,7 +27,7 @@ def _animation_file(out_dir: Path, animation_path) -> Path:
 
 def write_exports(out_dir, scene, animation_path=None, *, usd: bool = True, glb: bool = True) -> dict[str, Path]:
     """Read the animation ``animation_path`` (plan.npz layout: names, fps, positions,
-    orientations, …; default: the first of DIR/optimized.npz, animation.npz, plan.npz), check it
+    orientations, …; default: the first of DIR/animation.npz, optimized.npz, plan.npz), check it
     against ``scene`` (same objects, frames and fps), build each object's mesh with
     ``model_mesh(obj.model, obj.size, seed=scene.seed)`` and write DIR/animation.usdc (with its
     texture PNGs) and DIR/animation.glb, the scene's obstacles included.

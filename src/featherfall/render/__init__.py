@@ -1,0 +1,18 @@
+"""Previews of a planned or animated scene (§7): an H.264 MP4, a contact sheet and a
+trajectory plot.
+
+    from featherfall.render import render_outputs
+    info = render_outputs("out/", scene)      # reads out/animation.npz (or optimized / plan)
+
+Frames come from headless OpenGL (moderngl on EGL; Mesa's llvmpipe where there is no GPU)
+or, when no GL context can be created, from a NumPy z-buffer rasteriser.
+"""
+
+from .camera import Camera, frame_domain, look_at, model_matrix, perspective, quat_to_matrix
+from .frames import BACKENDS, Frames, render_frames
+from .outputs import (INPUT_NAMES, RenderError, render_outputs, video_info, write_contact_sheet,
+                      write_trajectories_png, write_video)
+
+__all__ = ["BACKENDS", "Camera", "Frames", "INPUT_NAMES", "RenderError", "frame_domain", "look_at", "model_matrix",
+           "perspective", "quat_to_matrix", "render_frames", "render_outputs", "video_info", "write_contact_sheet",
+           "write_trajectories_png", "write_video"]

@@ -1,0 +1,146 @@
+"""Camera, light and transform maths shared by both preview backends.
+
+Conventions: world metres, Y up; matrices are 4 × 4 float64 acting on column vectors
+(``clip = proj @ view @ [x, y, z, 1]``), OpenGL clip space (NDC z in [-1, 1]); pixel
+coordinates have x to the right and y down from the top row of the image, pixel centres at
+``i + 0.5``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Vertical field of view of the preview camera, degrees.
+FOV_Y_DEG = 45.0
+#: Camera direction from the domain centre: azimuth about +Y from +Z toward +X, elevation.
+AZIMUTH_DEG = 35.0
+ELEVATION_DEG = 20.0
+#: Fraction of the image half-width/height the domain's corners may use (a small margin).
+FILL = 0.92
+#: Unit vector from the scene toward the sun (from the camera's left, about 53° high, so
+#: shadows fall to the right, in view).
+SUN_DIRECTION = np.array([-0.6, 0.9, 0.3]) / np.linalg.norm([-0.6, 0.9, 0.3])
+
+
+def perspective(fovy_deg: float, aspect: float, near: float, far: float) -> np.ndarray:
+    f = 1.0 / np.tan(np.radians(fovy_deg) / 2)
+    return np.array([[f / aspect, 0, 0, 0],
+                     [0, f, 0, 0],
+                     [0, 0, (far + near) / (near - far), 2 * far * near / (near - far)],
+                     [0, 0, -1, 0]], dtype=np.float64)
+
+
+def orthographic(left, right, bottom, top, near, far) -> np.ndarray:
+    return np.array([[2 / (right - left), 0, 0, -(right + left) / (right - left)],
+                     [0, 2 / (top - bottom), 0, -(top + bottom) / (top - bottom)],
+                     [0, 0, -2 / (far - near), -(far + near) / (far - near)],
+                     [0, 0, 0, 1]], dtype=np.float64)
+
+
+def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    f = target - eye
+    f /= np.linalg.norm(f)
+    if abs(f @ up) > 0.999 * np.linalg.norm(up):
+        up = np.array([0.0, 0.0, 1.0])
+    s = np.cross(f, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    m = np.eye(4)
+    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
+    m[:3, 3] = -m[:3, :3] @ eye
+    return m
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """(..., 4) w-first quaternions (normalised here; zero or non-finite -> identity) to
+    (..., 3, 3) rotation matrices."""
+    q = np.asarray(q, dtype=np.float64)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    ok = np.isfinite(n) & (n > 1e-12)
+    q = np.where(ok, q / np.where(ok, n, 1.0), np.array([1.0, 0.0, 0.0, 0.0]))
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def model_matrix(position, quaternion) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = quat_to_matrix(quaternion)
+    m[:3, 3] = position
+    return m
+
+
+@dataclass
+class Camera:
+    """A pinhole camera: ``view`` and ``proj`` (4 × 4), image ``width`` × ``height`` px."""
+
+    eye: np.ndarray
+    target: np.ndarray
+    fovy_deg: float
+    width: int
+    height: int
+    near: float
+    far: float
+
+    @property
+    def view(self) -> np.ndarray:
+        return look_at(self.eye, self.target)
+
+    @property
+    def proj(self) -> np.ndarray:
+        return perspective(self.fovy_deg, self.width / self.height, self.near, self.far)
+
+    @property
+    def view_proj(self) -> np.ndarray:
+        return self.proj @ self.view
+
+    @property
+    def focal_px(self) -> float:
+        """Focal length in pixels (vertical)."""
+        return 0.5 * self.height / np.tan(np.radians(self.fovy_deg) / 2)
+
+    def project(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """(..., 3) world points -> ((..., 2) pixel coordinates x right / y down from the
+        top-left corner, (...,) view depth in metres, positive in front of the camera)."""
+        p = np.asarray(points, dtype=np.float64)
+        h = np.concatenate([p, np.ones(p.shape[:-1] + (1,))], axis=-1)
+        cam = h @ self.view.T
+        clip = cam @ self.proj.T
+        w = clip[..., 3:4]
+        ndc = clip[..., :2] / np.where(np.abs(w) > 1e-12, w, 1e-12)
+        px = np.stack([(ndc[..., 0] + 1) * 0.5 * self.width, (1 - ndc[..., 1]) * 0.5 * self.height], axis=-1)
+        return px, -cam[..., 2]
+
+
+def frame_domain(lower, upper, width: int, height: int, *, fovy_deg: float = FOV_Y_DEG,
+                 azimuth_deg: float = AZIMUTH_DEG, elevation_deg: float = ELEVATION_DEG,
+                 fill: float = FILL) -> Camera:
+    """The preview camera: looks at the domain centre from a raised 3/4 view (``azimuth_deg``
+    about +Y from +Z, ``elevation_deg`` up), at the least distance at which all eight corners
+    of the domain box project inside ``fill`` of the image half-sizes (vertical field of view
+    ``fovy_deg``)."""
+    lo, hi = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+    centre = 0.5 * (lo + hi)
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    d = np.array([np.sin(az) * np.cos(el), np.sin(el), np.cos(az) * np.cos(el)])  # centre -> eye
+    fwd = -d
+    right = np.cross(fwd, [0.0, 1.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    ty = np.tan(np.radians(fovy_deg) / 2)
+    tx = ty * width / height
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]) - centre
+    # depth of a corner = dist - p.d must reach |p.right| / (fill tx) and |p.up| / (fill ty)
+    need = corners @ d + np.maximum(np.abs(corners @ right) / (fill * tx), np.abs(corners @ up) / (fill * ty))
+    dist = float(max(need.max(), 1e-3))
+    radius = float(np.linalg.norm(hi - lo)) / 2
+    near = max(1e-3, 0.05 * (dist - radius)) if dist > radius else 1e-3 * max(radius, 1e-3)
+    far = dist + 40.0 * max(radius, 1e-3)
+    return Camera(eye=centre + dist * d, target=centre, fovy_deg=fovy_deg, width=int(width), height=int(height),
+                  near=near, far=far)

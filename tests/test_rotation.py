@@ -1,0 +1,235 @@
+"""Rotation refinement (§6): the paper's rasterised drag torque, the quasi-steady plate model,
+`rotate_animation` and `featherfall rotate`.
+
+Speed (measured on the development container, 2 CPUs, load ≈ 1.5–2.5 from other work):
+`rotate_animation` of one leaf (2856 triangles) × 300 frames in paper mode (8 substeps, 64×64
+pixels) ≈ 1.05 s in all, of which ≈ 0.2 s builds the mesh and ≈ 0.8 s is the rotation
+(`rotate_object`; feather/maple, ≈ 3500 triangles: ≈ 0.9 s); quasi-steady ≈ 1.1 s for the
+rotation.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from featherfall.models import Mesh
+from featherfall.models.mesh import vertex_normals
+from featherfall.planning.plan import read_plan, save_plan_file, velocities_of
+from featherfall.rotation import (RotationParams, drag_torque, flat_plate, rotate_animation, rotate_object,
+                                  simulate_free_plate)
+from featherfall.rotation.quat import angle_between, exp_map, from_matrix, multiply, to_matrix
+from featherfall.scene import load_scene
+
+
+def _mesh(verts, faces, name="test"):
+    verts = np.asarray(verts, float)
+    faces = np.asarray(faces)
+    return Mesh(name, verts, faces, vertex_normals(verts, faces))
+
+
+def tabbed_plate(side=0.1, tab=0.04, bend_deg=60.0) -> Mesh:
+    """A flat square (x–z plane) with a square tab on its +x edge bent up by ``bend_deg``,
+    recentred at its centre of mass (an asymmetric, non-planar plate)."""
+    plate = flat_plate(side, side, 4, 4)
+    b = math.radians(bend_deg)
+    s = side / 2
+    t0, t1 = -tab / 2, tab / 2
+    tv = np.array([[s, 0, t0], [s, 0, t1], [s + tab * math.cos(b), tab * math.sin(b), t1],
+                   [s + tab * math.cos(b), tab * math.sin(b), t0]])
+    n = len(plate.vertices)
+    verts = np.concatenate([plate.vertices, tv])
+    faces = np.concatenate([plate.faces, [[n, n + 1, n + 2], [n, n + 2, n + 3]]])
+    return _mesh(verts, faces, "tabbed").recentred()
+
+
+# -- quaternions ------------------------------------------------------------------------------
+
+def test_quaternion_helpers_w_first():
+    q = exp_map(np.array([0.0, 0.0, math.pi / 2]))
+    assert np.allclose(q, [math.cos(math.pi / 4), 0, 0, math.sin(math.pi / 4)])
+    assert np.allclose(to_matrix(q) @ [1, 0, 0], [0, 1, 0])
+    assert np.allclose(from_matrix(to_matrix(q)), q)
+    assert math.isclose(angle_between(multiply(q, q), [1, 0, 0, 0]), math.pi)
+
+
+# -- paper mode -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("mesh", [_mesh([[-.05, 0, -.05], [.05, 0, -.05], [.05, 0, .05], [-.05, 0, .05]],
+                                        [[0, 3, 2], [0, 2, 1]]), flat_plate(0.1, 0.1, 4, 4)])
+def test_paper_symmetric_plate_feels_no_torque(mesh):
+    v = np.array([0.3, -1.0, 0.2])
+    tau, force, area = drag_torque(mesh.vertices, mesh.faces, v)
+    P = 0.5 * 1.2 * 1.2 * (v @ v)
+    scale = P * area * 0.1                         # |F| × size
+    assert area > 0 and np.linalg.norm(force) > 0
+    assert np.linalg.norm(tau) <= 1e-12 * scale
+    q, w = rotate_object(mesh, 0.002, np.tile(v, (60, 1)), 30.0)
+    assert np.all(angle_between(q, [1, 0, 0, 0]) < 1e-9)
+
+
+def test_paper_asymmetric_plate_turns_about_an_axis_across_the_stream():
+    mesh = tabbed_plate()
+    v = np.array([0.0, -1.0, 0.0])
+    tau, _, _ = drag_torque(mesh.vertices, mesh.faces, v)
+    assert np.linalg.norm(tau) > 1e-6
+    assert abs(tau @ v) <= 1e-12 * np.linalg.norm(tau)       # ⟂ the stream
+    q, w = rotate_object(mesh, 0.002, np.tile(v, (61, 1)), 30.0)
+    assert math.degrees(angle_between(q[-1], [1, 0, 0, 0])) > 5.0
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0)
+    # a tilted stream too: the torque stays perpendicular to it
+    v2 = np.array([0.6, -1.0, 0.3])
+    tau2, _, _ = drag_torque(mesh.vertices, mesh.faces, v2)
+    assert abs(tau2 @ v2) <= 1e-12 * np.linalg.norm(tau2) * np.linalg.norm(v2)
+
+
+def test_angular_velocity_decays_exponentially_under_damping_alone():
+    mesh = flat_plate(0.1, 0.06, 4, 4)
+    c = 2.0
+    w0 = np.array([0.0, 3.0, 0.0])                  # along the normal: a principal axis
+    q, w = rotate_object(mesh, 0.002, np.zeros((91, 3)), 30.0, RotationParams(damping=c), omega0=w0)
+    t = np.arange(91) / 30.0
+    expected = 3.0 * np.exp(-c * t)
+    assert np.all(np.abs(np.linalg.norm(w, axis=1) - expected) <= 0.01 * expected)
+
+
+def test_rasterised_torque_matches_the_analytic_integral_and_converges():
+    tri = np.array([[0.02, 0.01, -0.03], [0.09, 0.03, 0.01], [0.04, -0.02, 0.07]])
+    faces = np.array([[0, 1, 2]])
+    v = np.array([0.4, -1.0, 0.25])
+    vh = v / np.linalg.norm(v)
+    n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
+    area_proj = 0.5 * abs(n @ vh)
+    P = 0.5 * 1.2 * 1.2 * (v @ v)
+    exact = np.cross(tri.mean(axis=0), -P * area_proj * vh)      # uniform load: F × centroid
+    errs = {}
+    for px in (64, 256, 1024):
+        tau, _, _ = drag_torque(tri, faces, v, pixels=px)
+        errs[px] = np.linalg.norm(tau - exact) / np.linalg.norm(exact)
+    assert errs[64] < 0.02                                      # measured 0.98 %
+    assert errs[256] < errs[64] / 3 and errs[1024] < errs[64] / 3   # measured 0.03 %, < 0.01 %
+
+
+# -- quasi-steady mode ------------------------------------------------------------------------
+
+def _swings(tilt, threshold=math.radians(5.0)):
+    """Sign changes of the tilt between beyond +threshold and beyond −threshold (hysteresis, so
+    that jitter about zero does not count)."""
+    state, n = 0, 0
+    for x in tilt:
+        s = 1 if x > threshold else -1 if x < -threshold else 0
+        if s and s != state:
+            n += state != 0
+            state = s
+    return n
+
+
+def test_quasi_steady_light_plate_flutters_broadside_on():
+    # a tissue-paper plate: chord 5 cm, span 10 cm, 0.1 g (20 g/m²), released at 20° tilt
+    r = simulate_free_plate(flat_plate(0.05, 0.10), 1e-4, "quasi-steady", seconds=3.0, dt=1e-3, initial_tilt=20.0)
+    half = len(r["times"]) // 2
+    mean_tilt = math.degrees(r["tilt_from_vertical"][half:].mean())
+    assert mean_tilt < 35.0                                    # broadside-on on average (measured ≈ 27.5°)
+    assert _swings(r["tilt"]) >= 2                             # flutter: swings from side to side (measured 4)
+    assert abs(math.degrees(r["rotation"][-1])) < 180.0        # … without turning over
+    assert r["positions"][-1, 1] < -0.5                        # and it does fall
+
+
+def test_quasi_steady_narrow_plate_tumbles():
+    # a narrower strip of similar paper: chord 2 cm, span 10 cm, 0.05 g (25 g/m²), released at 20°
+    r = simulate_free_plate(flat_plate(0.02, 0.10), 5e-5, "quasi-steady", seconds=3.0, dt=1e-3, initial_tilt=20.0)
+    assert abs(math.degrees(r["rotation"][-1])) > 360.0       # tumbles (measured ≈ 2250°)
+
+
+# -- rotate_animation and the CLI ------------------------------------------------------------------
+
+SCENE = """[scene]
+name = 'rot'
+frames = 30
+domain = [[0, 0, 0], [4, 4, 4]]
+seed = 3
+
+[[object]]
+name = 'leaf1'
+model = 'leaf'
+mass = 0.002
+size = 0.12
+start = { frame = 0, position = [1.0, 3.0, 1.0] }
+
+[[object]]
+name = 'feather1'
+model = 'feather'
+mass = 0.003
+size = 0.2
+start = { frame = 0, position = [3.0, 3.0, 3.0] }
+"""
+
+
+@pytest.fixture
+def animated_input(tmp_path):
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(SCENE)
+    t = np.arange(30) / 30.0
+    p1 = np.stack([1.0 + 0.3 * np.sin(3 * t), 3.0 - 0.8 * t, 1.0 + 0.1 * t], axis=1)
+    p2 = np.stack([3.0 - 0.2 * t, 3.0 - 0.6 * t - 0.2 * t ** 2, 3.0 + 0.2 * np.cos(2 * t)], axis=1)
+    pos = np.stack([p1, p2], axis=1)
+    q = np.zeros((30, 2, 4))
+    q[..., 0] = 1
+    ann = np.zeros((30, 2), np.int8)
+    ann[10:20, 1] = 1
+    out = tmp_path / "run"
+    out.mkdir()
+    save_plan_file(out / "optimized.npz", ["leaf1", "feather1"], 30.0, pos, velocities_of(pos, 30.0), q, ann)
+    return scene_file, out
+
+
+def test_rotate_animation_writes_plan_layout_and_report(animated_input):
+    scene_file, out = animated_input
+    sc = load_scene(scene_file)
+    sec = rotate_animation(sc, out / "optimized.npz", out)
+    src = read_plan(out / "optimized.npz", sc)
+    anim = read_plan(out / "animation.npz", sc)
+    assert [str(x) for x in anim["names"]] == ["leaf1", "feather1"]
+    assert float(anim["fps"]) == 30.0
+    for k in ("positions", "velocities", "annotations"):
+        assert np.array_equal(anim[k], src[k])
+    q = anim["orientations"]
+    assert q.shape == (30, 2, 4)
+    assert np.allclose(np.linalg.norm(q, axis=2), 1.0)
+    assert np.allclose(q[0], [1, 0, 0, 0])
+    assert np.any(angle_between(q[-1], q[0]) > 1e-6)           # something turned
+    rep = json.loads((out / "report.json").read_text())["rotation"]
+    assert rep["mode"] == "paper" and sec["mode"] == "paper"
+    assert [o["object"] for o in rep["objects"]] == ["leaf1", "feather1"]
+    for o in rep["objects"]:
+        assert o["max_angular_speed_rad_s"] >= 0 and 0 <= o["mean_tilt_deg"] <= 90
+    assert rep["seconds"] > 0
+
+
+def test_cli_rotate_runs_and_refuses_a_mismatched_input(animated_input, tmp_path):
+    scene_file, out = animated_input
+    res = run_cli("rotate", scene_file, "--in", out / "optimized.npz", "--out", out, "--mode", "quasi-steady",
+                  timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert (out / "animation.npz").exists()
+    assert json.loads((out / "report.json").read_text())["rotation"]["mode"] == "quasi-steady"
+    other = tmp_path / "other.npz"
+    z = np.zeros((30, 1, 3))
+    q = np.zeros((30, 1, 4))
+    q[..., 0] = 1
+    save_plan_file(other, ["someone"], 30.0, z, z, q, np.zeros((30, 1), np.int8))
+    bad = run_cli("rotate", scene_file, "--in", other, "--out", out, timeout=120)
+    assert bad.returncode == 2
+    assert len(bad.stderr.strip().splitlines()) == 1 and bad.stderr.startswith("error:")
+    # in process (no interpreter start-up): a missing input and an unknown mode
+    from typer.testing import CliRunner
+
+    from featherfall.cli import app
+
+    runner = CliRunner()
+    for args in (["--in", str(tmp_path / "nope.npz")], ["--in", str(out / "optimized.npz"), "--mode", "spin"]):
+        r = runner.invoke(app, ["rotate", str(scene_file), "--out", str(out), *args])
+        assert r.exit_code == 2
+        assert len(r.stderr.strip().splitlines()) == 1 and r.stderr.startswith("error:")
