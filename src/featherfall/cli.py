@@ -271,6 +271,19 @@ def optimize_cmd(
         raise typer.Exit(130)
 
 
+def _scene_and_out(scene: Path, out: Path | None = None):
+    """Load a scene (one-line error and exit 2 if bad) and check ``out`` can be a folder."""
+    from .scene import SceneError, load_scene
+
+    try:
+        sc = load_scene(scene)
+    except SceneError as exc:
+        _fail(str(exc))
+    if out is not None and out.exists() and not out.is_dir():
+        _fail(f"--out {out}: exists and is not a folder")
+    return sc
+
+
 @app.command("rotate")
 def rotate_cmd(
     scene: Path = typer.Argument(..., help="Scene file (.toml)."),
@@ -283,16 +296,10 @@ def rotate_cmd(
     from .planning import PlanFileError, read_plan
     from .rotation import MODES
     from .rotation.run import rotate_animation
-    from .scene import SceneError, load_scene
 
     if mode not in MODES:
         _fail(f"--mode: must be one of {' | '.join(MODES)}, got {mode!r}")
-    try:
-        sc = load_scene(scene)
-    except SceneError as exc:
-        _fail(str(exc))
-    if out.exists() and not out.is_dir():
-        _fail(f"--out {out}: exists and is not a folder")
+    sc = _scene_and_out(scene, out)
     try:
         read_plan(in_path, sc)
         sec = rotate_animation(sc, in_path, out, mode=mode, seed=seed)
@@ -313,14 +320,8 @@ def export_cmd(
     """Write the animation as USD (animation.usdc) and glTF binary (animation.glb) with textured models."""
     from .export import write_exports
     from .planning import PlanFileError
-    from .scene import SceneError, load_scene
 
-    try:
-        sc = load_scene(scene)
-    except SceneError as exc:
-        _fail(str(exc))
-    if out.exists() and not out.is_dir():
-        _fail(f"--out {out}: exists and is not a folder")
+    sc = _scene_and_out(scene, out)
     try:
         paths = write_exports(out, sc, in_path)
     except (PlanFileError, ValueError) as exc:
@@ -341,17 +342,13 @@ def render_cmd(
     from .pipeline import recorded_scene
     from .planning import PlanFileError
     from .render import render_outputs
-    from .scene import SceneError, load_scene
 
     if not out.is_dir():
         _fail(f"{out}: not a folder")
     scene = scene or recorded_scene(out)
     if scene is None:
         _fail(f"{out / 'run.json'}: no scene recorded; give --scene SCENE.toml")
-    try:
-        sc = load_scene(scene)
-    except SceneError as exc:
-        _fail(str(exc))
+    sc = _scene_and_out(scene)
     try:
         info = render_outputs(out, sc, in_path, width=width, height=height)
     except (PlanFileError, ValueError) as exc:
