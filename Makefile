@@ -4,7 +4,7 @@ PY     := $(VENV)/bin/python
 OUT    ?= out/demo
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-all bench bench-setup databases clean
+.PHONY: setup demo test test-all bench bench-setup databases gallery clean
 
 setup:
 	@bash scripts/setup.sh
@@ -33,6 +33,10 @@ bench-setup: setup
 
 bench: bench-setup
 	@$(PY) benchmarks/run_all.py
+
+# Regenerate docs/gallery/ (every gallery scene end to end; about 20 minutes on 2 cores).
+gallery: setup
+	$(PY) scripts/gallery.py
 
 # Rebuild the databases shipped inside the package (about 5 minutes each on 2 cores).
 databases: setup

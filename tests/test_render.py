@@ -6,7 +6,7 @@ from PIL import Image
 
 from featherfall.models import Mesh, model_mesh
 from featherfall.planning.plan import save_plan_file
-from featherfall.render import (RenderError, frame_domain, quat_to_matrix, render_frames, render_outputs,
+from featherfall.render import (RenderError, frame_domain, frame_objects, quat_to_matrix, render_frames, render_outputs,
                                 video_info, write_video)
 from featherfall.scene import parse_scene
 
@@ -111,12 +111,12 @@ def test_leaf_pixels_differ_from_background(tiny, backend):
     fr = render_frames(scene, scene.object_names, pos, ori, meshes, frames=[f], backend=backend)
     img = next(fr).astype(int)
     fr.close()
+    cam = frame_objects(scene.domain, pos, 640, 360)  # the default camera frames where the objects go
+    assert np.allclose(fr.camera.view_proj, cam.view_proj)
     empty = render_frames(scene, [], np.zeros((FRAMES, 0, 3)), np.zeros((FRAMES, 0, 4)), [], frames=[f],
-                          backend=backend)
+                          backend=backend, camera=cam)
     bg = next(empty).astype(int)
     empty.close()
-    cam = frame_domain(scene.domain[0], scene.domain[1], 640, 360)
-    assert np.allclose(fr.camera.view_proj, cam.view_proj)
     px, depth = cam.project(pos[f])
     for (x, y), d in zip(px, depth):
         assert 0 <= x < 640 and 0 <= y < 360 and d > 0
@@ -158,10 +158,11 @@ def test_texture_orientation_and_cutout(tiny, backend):
     card = _uv_card(cam, centre)
     one = np.zeros((1, 1, 3))
     ident = np.array([[[1.0, 0, 0, 0]]])
-    fr = render_frames(scene, ["a"], one, ident, [card], backend=backend)
+    fr = render_frames(scene, ["a"], one, ident, [card], backend=backend, camera=cam)
     img = next(fr).astype(int)
     fr.close()
-    bg = next(render_frames(scene, [], np.zeros((1, 0, 3)), np.zeros((1, 0, 4)), [], backend=backend)).astype(int)
+    bg = next(render_frames(scene, [], np.zeros((1, 0, 3)), np.zeros((1, 0, 4)), [], backend=backend,
+                            camera=cam)).astype(int)
     right, up = cam.view[0, :3], cam.view[1, :3]
 
     def at(p):
@@ -174,6 +175,15 @@ def test_texture_orientation_and_cutout(tiny, backend):
     assert bottom_right[2] > bottom_right[0] + 40, bottom_right  # blue at the bottom
     cut, behind = at(centre - 0.25 * up - 0.25 * right)
     assert np.abs(cut - behind).max() <= 2                   # cut out: the background shows
+
+
+def test_default_camera_frames_the_objects_paths_and_the_ground(tiny):
+    scene, out, pos = tiny[:3]
+    cam = frame_objects(scene.domain, pos, 640, 360)
+    px, depth = cam.project(pos.reshape(-1, 3))
+    assert np.all(depth > cam.near) and np.all((px >= 0) & (px <= [640, 360]))
+    whole = frame_domain(scene.domain[0], scene.domain[1], 640, 360)
+    assert np.linalg.norm(cam.eye - cam.target) <= np.linalg.norm(whole.eye - whole.target) + 1e-9
 
 
 def test_camera_frames_the_domain(tiny):

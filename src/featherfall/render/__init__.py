@@ -8,11 +8,11 @@ Frames come from headless OpenGL (moderngl on EGL; Mesa's llvmpipe where there i
 or, when no GL context can be created, from a NumPy z-buffer rasteriser.
 """
 
-from .camera import Camera, frame_domain, look_at, model_matrix, perspective, quat_to_matrix
+from .camera import Camera, frame_domain, frame_objects, look_at, model_matrix, perspective, quat_to_matrix
 from .frames import BACKENDS, Frames, render_frames
 from .outputs import (INPUT_NAMES, RenderError, render_outputs, video_info, write_contact_sheet,
                       write_trajectories_png, write_video)
 
-__all__ = ["BACKENDS", "Camera", "Frames", "INPUT_NAMES", "RenderError", "frame_domain", "look_at", "model_matrix",
+__all__ = ["BACKENDS", "Camera", "Frames", "INPUT_NAMES", "RenderError", "frame_domain", "frame_objects", "look_at", "model_matrix",
            "perspective", "quat_to_matrix", "render_frames", "render_outputs", "video_info", "write_contact_sheet",
            "write_trajectories_png", "write_video"]

@@ -144,3 +144,20 @@ def frame_domain(lower, upper, width: int, height: int, *, fovy_deg: float = FOV
     far = dist + 40.0 * max(radius, 1e-3)
     return Camera(eye=centre + dist * d, target=centre, fovy_deg=fovy_deg, width=int(width), height=int(height),
                   near=near, far=far)
+
+
+def frame_objects(domain, positions, width: int, height: int, *, pad: float = 0.4, **kw) -> Camera:
+    """The preview camera framing where the objects go rather than the whole domain: the box of
+    every object position over the frames, ``pad`` metres wider on each side and reaching down
+    to the ground, clipped to the domain (:func:`frame_domain` of that box).  A 12 cm leaf in a
+    4 m domain is a few pixels across when the camera frames the domain."""
+    lo, hi = (np.asarray(a, dtype=np.float64) for a in domain)
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p) == 0:
+        return frame_domain(lo, hi, width, height, **kw)
+    blo = np.maximum(p.min(axis=0) - pad, lo)
+    bhi = np.minimum(p.max(axis=0) + pad, hi)
+    blo[1] = lo[1]  # keep the ground in view
+    bhi = np.maximum(bhi, blo + 1e-3)
+    return frame_domain(blo, bhi, width, height, **kw)
