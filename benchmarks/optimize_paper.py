@@ -52,10 +52,10 @@ def main() -> None:
     t1 = time.perf_counter()
     sec = run_optimisation(scene, npz, out, opts, progress=progress)
     wall = time.perf_counter() - t1
-    c1 = scene.fps ** 2  # E_x's weight (OptimiseOptions.c1 = None: 1/dt²)
+    w = sec["weights"]
     before, after = sec["terms"][0], sec["terms"][-1]
-    sph_before = c1 * before["E_x"] + before["E_v"]
-    sph_after = c1 * after["E_x"] + after["E_v"]
+    sph_before = w["E_x"] * before["E_x"] + w["E_v"] * before["E_v"]
+    sph_after = w["E_x"] * after["E_x"] + w["E_v"] * after["E_v"]
     with np.load(out / "optimized.npz") as z, np.load(npz) as p:
         moved = np.linalg.norm(z["positions"] - p["positions"], axis=2)
     keyframes = [{"object": c["object"], "frame": c["frame"], "error": c["error"], "radius": c["radius"]}

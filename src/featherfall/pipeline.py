@@ -23,7 +23,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -74,7 +74,6 @@ class StageUI:
     progress: Callable[[dict], None] | None = None
     done: Callable[[str, float, bool], None] = lambda name, seconds, skipped: None
     plan_progress: Callable[[int, int], None] | None = None
-    extra: dict = field(default_factory=dict)
 
 
 def _file_digest(path: Path) -> str | None:

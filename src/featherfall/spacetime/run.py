@@ -115,6 +115,7 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
     section = {
         "iterations": res.iterations,
         "cost": res.cost,
+        "weights": opts.weights(problem.params.dt_frame),
         "pass_starts": res.pass_starts,
         "terms": res.terms,
         "constraints": cons,

@@ -81,6 +81,11 @@ class OptimiseOptions:
         if self.window is not None and self.window < 1:
             raise ValueError(f"window must be None or >= 1 frame, got {self.window}")
 
+    def weights(self, dt_frame: float) -> dict[str, float]:
+        """The weights of E's terms, with c1 = 1/Δt² when not given."""
+        c1 = self.c1 if self.c1 is not None else 1.0 / dt_frame ** 2
+        return {"E_x": c1, "E_v": self.c2, "E_c": self.c3}
+
 
 @dataclass
 class OptimiseResult:
@@ -100,11 +105,6 @@ class OptimiseResult:
     pass_starts: list[int] = field(default_factory=list)  # indices into cost where an outer pass began
     wind: "WindGrid | None" = None
     accepted_fields: int = 0  # force-field refits that lowered E and were kept
-
-
-def neighbour_operators(X: np.ndarray, radius: float) -> list:
-    """E_c's spatial averaging operator per frame: every particle within ``radius``."""
-    return [NeighbourOperators(X, radius)[f] for f in range(X.shape[0])]
 
 
 class NeighbourOperators:
@@ -142,7 +142,7 @@ class Objective:
         self.predictor = SPHPredictor(problem.m, problem.kind, problem.params, external=ext,
                                       cache_frames=cache_frames)
         self.smooth: SmoothnessTerm | None = None
-        self.c1 = opts.c1 if opts.c1 is not None else 1.0 / problem.params.dt_frame ** 2
+        self.w = opts.weights(problem.params.dt_frame)
         lo, hi = (np.asarray(a, float) for a in problem.scene.domain)
         reach = 10.0 * float(np.max(hi - lo))
         self._bounds = (lo - reach, hi + reach)
@@ -154,7 +154,7 @@ class Objective:
                                      self.o.c32)
 
     def weighted(self, parts: dict) -> float:
-        return self.c1 * parts["E_x"] + self.o.c2 * parts["E_v"] + self.o.c3 * parts["E_c"]
+        return sum(self.w[k] * parts[k] for k in self.w)
 
     def sane(self, x: np.ndarray, v: np.ndarray) -> bool:
         """A state the predictor can take: finite, inside a generous box, slower than blow-up."""
@@ -191,7 +191,7 @@ class WindowCost:
     def evaluate(self, Xw: np.ndarray, Vw: np.ndarray, grad: bool = True):
         """(cost, dcost/dXw, dcost/dVw, {term: local value}); cost inf when SPH blows up."""
         obj, a, b = self.obj, self.a, self.b
-        pred, c1, c2 = obj.predictor, obj.c1, obj.o.c2
+        pred, c1, c2 = obj.predictor, obj.w["E_x"], obj.w["E_v"]
         gX, gV = np.zeros_like(Xw), np.zeros_like(Vw)
         ex = ev = 0.0
         bad = (np.inf, gX, gV, {"E_x": np.inf, "E_v": np.inf, "E_c": np.inf})
@@ -227,7 +227,7 @@ class WindowCost:
         parts = {"E_x": ex, "E_v": ev, "E_c": ec}
         e = obj.weighted(parts)
         if grad:
-            gV += obj.o.c3 * gc
+            gV += obj.w["E_c"] * gc
             if not (np.isfinite(e) and np.all(np.isfinite(gX)) and np.all(np.isfinite(gV))):
                 obj.rejected += 1
                 return bad
