@@ -62,6 +62,39 @@ def test_a_rerun_skips_finished_stages_and_from_reruns_the_rest(done):
     assert [s for s, r in res.items() if r["status"] == "done"] == ["rotate", "export"]
 
 
+def test_a_changed_rotation_key_reruns_from_rotate(done, tmp_path):
+    import shutil
+
+    scene, out, _ = done
+    out2 = tmp_path / "out"
+    shutil.copytree(out, out2)
+    run_pipeline(scene, out2, FAST, until="export")  # up to date with FAST (earlier tests may have changed it)
+    assert all(r["status"] == "skipped" for r in run_pipeline(scene, out2, FAST, until="export").values())
+    before = json.loads((out2 / "run.json").read_text())
+    a = "name = 'a'\nmodel = 'feather'\n"
+    text = SMALL.replace(a, a + "rotation = 'quasi-steady'\n")
+    assert text != SMALL
+    scene.write_text(text)  # the same file, edited (the scene's digest covers its path); put back below
+    try:
+        _rotation_key_reruns(scene, out2, before)
+    finally:
+        scene.write_text(SMALL)
+
+
+def _rotation_key_reruns(keyed, out2, before):
+    res = run_pipeline(keyed, out2, FAST, until="export")
+    assert [s for s, r in res.items() if r["status"] == "done"] == ["rotate", "export"]
+    assert "quasi-steady by scene key" in res["rotate"]["summary"]
+    after = json.loads((out2 / "run.json").read_text())
+    assert after["scene"] == before["scene"]  # the planning digest leaves the keys out ...
+    for stage in ("plan", "optimize"):
+        assert after["stages"][stage] == before["stages"][stage]
+    assert after["stages"]["rotate"]["scene"] != before["stages"]["rotate"]["scene"]  # ... rotate's has them
+    rep = json.loads((out2 / "report.json").read_text())["rotation"]
+    assert {o["object"]: o["mode"] for o in rep["objects"]} == {"a": "quasi-steady", "b": "paper"}
+    assert all(r["status"] == "skipped" for r in run_pipeline(keyed, out2, FAST, until="export").values())
+
+
 def test_from_a_stage_whose_input_is_missing_or_of_another_scene_is_refused(done, tmp_path):
     scene, out, _ = done
     before = digests(out)

@@ -233,3 +233,62 @@ def test_cli_rotate_runs_and_refuses_a_mismatched_input(animated_input, tmp_path
         r = runner.invoke(app, ["rotate", str(scene_file), "--out", str(out), *args])
         assert r.exit_code == 2
         assert len(r.stderr.strip().splitlines()) == 1 and r.stderr.startswith("error:")
+
+
+# -- the per-object rotation key -----------------------------------------------------------------
+
+def _leaf(name, x, rotation=None):
+    key = f"rotation = '{rotation}'\n" if rotation else ""
+    return (f"[[object]]\nname = '{name}'\nmodel = 'leaf'\nmass = 0.002\nsize = 0.12\n{key}"
+            f"start = {{ frame = 0, position = [{x}, 3.0, 1.0] }}\n")
+
+
+def _leaves_input(tmp_path, label, leaves, frames=12):
+    """Scene file with the leaves ``(name, x, rotation)`` and DIR/optimized.npz of their paths
+    (each leaf's path depends only on its x, so a leaf alone gets the same path)."""
+    d = tmp_path / label
+    d.mkdir()
+    scene_file = d / "scene.toml"
+    scene_file.write_text(f"[scene]\nname = 'two-leaves'\nframes = {frames}\ndomain = [[0, 0, 0], [4, 4, 4]]\n"
+                          "seed = 3\n" + "".join(_leaf(*leaf) for leaf in leaves))
+    t = np.arange(frames) / 30.0
+    pos = np.stack([np.stack([x + 0.4 * np.sin(4 * t + x), 3.0 - 1.2 * t, 1.0 + 0.3 * t * x], axis=1)
+                    for _, x, _ in leaves], axis=1)
+    q = np.zeros((frames, len(leaves), 4))
+    q[..., 0] = 1
+    save_plan_file(d / "optimized.npz", [n for n, _, _ in leaves], 30.0, pos, velocities_of(pos, 30.0), q,
+                   np.zeros((frames, len(leaves)), np.int8))
+    return load_scene(scene_file), d
+
+
+def test_rotation_key_chooses_each_objects_mode(tmp_path):
+    sc, d = _leaves_input(tmp_path, "mixed", [("lp", 1.0, "paper"), ("lq", 2.5, "quasi-steady")])
+    sec = rotate_animation(sc, d / "optimized.npz", d)
+    assert sec["mode"] == "paper"                               # the default, for objects without a key
+    assert [(o["object"], o["mode"]) for o in sec["objects"]] == [("lp", "paper"), ("lq", "quasi-steady")]
+    assert [o["angular_damping"] for o in sec["objects"]] == [2.0, 0.0]
+    rep = json.loads((d / "report.json").read_text())["rotation"]
+    assert [o["mode"] for o in rep["objects"]] == ["paper", "quasi-steady"]
+    mixed = read_plan(d / "animation.npz", sc)["orientations"]
+    # each leaf alone, rotated with the mode its key names, gives the same orientations
+    for j, (name, x, mode) in enumerate([("lp", 1.0, "paper"), ("lq", 2.5, "quasi-steady")]):
+        sc1, d1 = _leaves_input(tmp_path, f"alone-{name}", [(name, x, None)])
+        rotate_animation(sc1, d1 / "optimized.npz", d1, mode=mode)
+        alone = read_plan(d1 / "animation.npz", sc1)["orientations"]
+        np.testing.assert_array_equal(mixed[:, j], alone[:, 0])
+    assert np.any(angle_between(mixed[-1, 1], mixed[0, 1]) > 1e-6)   # the quasi-steady leaf turned
+    # the two models really differ on this path (else the check above proves nothing)
+    sc2, d2 = _leaves_input(tmp_path, "other-mode", [("lq", 2.5, None)])
+    rotate_animation(sc2, d2 / "optimized.npz", d2, mode="paper")
+    assert not np.allclose(read_plan(d2 / "animation.npz", sc2)["orientations"][:, 0], mixed[:, 1])
+
+
+def test_explicit_mode_is_the_default_for_objects_without_a_key(tmp_path):
+    sc, d = _leaves_input(tmp_path, "partly", [("lk", 1.0, "paper"), ("ln", 2.5, None)], frames=6)
+    sec = rotate_animation(sc, d / "optimized.npz", d, mode="quasi-steady")
+    assert sec["mode"] == "quasi-steady"
+    assert [o["mode"] for o in sec["objects"]] == ["paper", "quasi-steady"]   # the key wins over mode
+    from featherfall.rotation.run import describe_modes
+
+    assert describe_modes(sec) == "quasi-steady (1 of 2 objects paper by scene key)"
+    assert describe_modes({**sec, "objects": sec["objects"][1:]}) == "quasi-steady"

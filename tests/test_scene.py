@@ -210,6 +210,30 @@ def test_start_frame_and_group_members():
     assert all(s.object(n).group == "g" for n in g.members)
 
 
+def test_rotation_key_per_object_and_group():
+    from featherfall.rotation import MODES
+    from featherfall.scene import ROTATION_MODES
+
+    assert ROTATION_MODES == MODES  # the scene's list is the rotation package's
+    plain = parse(base_scene())
+    assert all(o.rotation is None for o in plain.objects)
+    assert all("rotation" not in o for o in plain.to_dict()["objects"])  # absent key: dict as before
+    d = base_scene()
+    d["object"][0]["rotation"] = "quasi-steady"
+    d["object"][1]["rotation"] = "paper"
+    d["group"][0]["rotation"] = "quasi-steady"
+    s = parse(d)
+    assert s.object("f1").rotation == "quasi-steady" and s.object("f2").rotation == "paper"
+    assert all(s.object(n).rotation == "quasi-steady" for n in s.group("g").members)
+    by_name = {o["name"]: o for o in s.to_dict()["objects"]}
+    assert by_name["f1"]["rotation"] == "quasi-steady" and by_name["g_002"]["rotation"] == "quasi-steady"
+    assert json.dumps(parse(d).to_dict()) == json.dumps({**scene_from_dict(d).to_dict(), "source": "bad.toml"})
+    # everything else resolves as without the keys
+    strip = [{k: v for k, v in o.items() if k != "rotation"} for o in s.to_dict()["objects"]]
+    assert strip == plain.to_dict()["objects"]
+    assert s.to_dict()["groups"] == plain.to_dict()["groups"] and s.to_dict()["groups"][0]["name"] == "g"
+
+
 # --------------------------------------------------------------------------- bad inputs
 
 def _set(path, value):
@@ -378,6 +402,14 @@ BAD = [
      "keyframe[0].on: only applies to a text or image keyframe"),
     ("keyframe without source", _del(["keyframe", 0, "positions"]),
      "keyframe[0].positions: give exactly one of positions, text or image"),
+    ("rotation unknown", _set(["object", 1, "rotation"], "spin"),
+     "object[1].rotation: unknown rotation model 'spin'; expected one of 'paper', 'quasi-steady'"),
+    ("rotation case", _set(["object", 0, "rotation"], "Paper"), "object[0].rotation: unknown rotation model 'Paper'"),
+    ("rotation not a string", _set(["object", 0, "rotation"], 1),
+     "object[0].rotation: must be a string, got an integer"),
+    ("group rotation unknown", _set(["group", 0, "rotation"], "quasi_steady"),
+     "group[0].rotation: unknown rotation model 'quasi_steady'"),
+    ("group rotation empty", _set(["group", 0, "rotation"], ""), "group[0].rotation: unknown rotation model ''"),
 ]
 
 

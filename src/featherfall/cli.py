@@ -289,13 +289,14 @@ def rotate_cmd(
     scene: Path = typer.Argument(..., help="Scene file (.toml)."),
     in_path: Path = typer.Option(..., "--in", help="The path to rotate along (DIR/optimized.npz, plan layout)."),
     out: Path = typer.Option(..., "--out", help="Output folder: animation.npz, report.json (rotation)."),
-    mode: str = typer.Option("paper", help="paper (§6 rasterised drag torque) | quasi-steady (thin-plate model)"),
+    mode: str = typer.Option("paper", help="paper (§6 rasterised drag torque) | quasi-steady (thin-plate model), "
+                                           "for objects without a rotation key in the scene file"),
     seed: Optional[int] = typer.Option(None, help="Seed of the built-in models (default: the scene's)."),
 ) -> None:
     """Orient every object along its path from air loads on its mesh (§6); translation unchanged."""
     from .planning import PlanFileError, read_plan
     from .rotation import MODES
-    from .rotation.run import rotate_animation
+    from .rotation.run import describe_modes, rotate_animation
 
     if mode not in MODES:
         _fail(f"--mode: must be one of {' | '.join(MODES)}, got {mode!r}")
@@ -306,7 +307,8 @@ def rotate_cmd(
     except (PlanFileError, ValueError) as exc:
         _fail(" ".join(str(exc).split()))
     fastest = max(sec["objects"], key=lambda o: o["max_angular_speed_rad_s"])
-    typer.echo(f"wrote {out / 'animation.npz'}: {len(sec['objects'])} objects, mode {sec['mode']}, fastest turn "
+    typer.echo(f"wrote {out / 'animation.npz'}: {len(sec['objects'])} objects, mode {describe_modes(sec)}, "
+               f"fastest turn "
                f"{fastest['max_angular_speed_rad_s']:.2f} rad/s ({fastest['object']}), {sec['seconds']:.1f} s")
 
 
@@ -371,7 +373,7 @@ def run_cmd(
     window: int = typer.Option(30, help="Optimisation: frames per window (0: all at once)."),
     gas_spacing: float = typer.Option(4.0 / 14, help="Optimisation: gas particle spacing, m."),
     particles_per_object: int = typer.Option(5, help="Optimisation: particles per object."),
-    mode: str = typer.Option("paper", help="Rotation: paper | quasi-steady."),
+    mode: str = typer.Option("paper", help="Rotation: paper | quasi-steady, for objects without a rotation key."),
     width: int = typer.Option(640, help="Preview width, pixels."),
     height: int = typer.Option(360, help="Preview height, pixels."),
 ) -> None:

@@ -12,8 +12,9 @@ Stages and their files in DIR (each reads the previous stage's file)::
 stage, a digest of the scene and of the stage's options and of its input and output files.  A
 rerun skips every stage whose record still matches (same scene, options and files) and runs the
 rest, so an interrupted run resumes after its last finished stage and a changed option reruns
-only the stages from the first one it affects.  ``--from`` reruns from a stage (its input must
-exist and belong to the scene); ``--until`` stops after one.  A failing stage raises
+only the stages from the first one it affects.  The objects' ``rotation`` keys count in the scene
+digest of rotate and the stages after it only, so changing one reruns from rotate.  ``--from``
+reruns from a stage (its input must exist and belong to the scene); ``--until`` stops after one.  A failing stage raises
 :class:`PipelineError` (one line) and leaves every earlier output as it was.
 """
 
@@ -86,8 +87,15 @@ def _file_digest(path: Path) -> str | None:
     return h.hexdigest()[:16]
 
 
-def _scene_digest(scene) -> str:
-    return hashlib.sha256(json.dumps(scene.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:16]
+def _scene_digest(scene, rotation: bool = True) -> str:
+    """Digest of the resolved scene; ``rotation=False`` leaves out the objects' ``rotation`` keys,
+    which only the rotate stage reads (so a changed key reruns rotate and what follows, not the
+    planning and optimisation before it; a scene without keys digests the same either way)."""
+    d = scene.to_dict()
+    if not rotation:
+        for o in d["objects"]:
+            o.pop("rotation", None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def _load_state(out: Path) -> dict:
@@ -105,7 +113,8 @@ def _save_state(out: Path, state: dict) -> None:
 
 def _record(scene, stage: str, opts: RunOptions, out: Path) -> dict:
     inp = INPUT[stage]
-    return {"scene": _scene_digest(scene), "options": opts.for_stage(stage),
+    rotation = STAGES.index(stage) >= STAGES.index("rotate")  # the stages that see the rotation keys
+    return {"scene": _scene_digest(scene, rotation), "options": opts.for_stage(stage),
             "input": _file_digest(out / inp) if inp else None, "output": _file_digest(out / OUTPUT[stage])}
 
 
@@ -149,13 +158,13 @@ def _stage_optimize(scene, out: Path, opts: RunOptions, ui: StageUI) -> str:
 
 def _stage_rotate(scene, out: Path, opts: RunOptions, ui: StageUI) -> str:
     from .planning import PlanFileError
-    from .rotation import rotate_animation
+    from .rotation.run import describe_modes, rotate_animation
 
     try:
         sec = rotate_animation(scene, out / "optimized.npz", out, mode=opts.rotation_mode)
     except (PlanFileError, ValueError) as exc:
         raise PipelineError(str(exc)) from None
-    return f"mode {opts.rotation_mode}, {sec.get('seconds', 0.0):.1f} s"
+    return f"mode {describe_modes(sec)}, {sec.get('seconds', 0.0):.1f} s"
 
 
 def _stage_export(scene, out: Path, opts: RunOptions, ui: StageUI) -> str:
@@ -232,7 +241,7 @@ def run_pipeline(scene_path: str | Path, out_dir: str | Path, opts: RunOptions |
             except PlanFileError as exc:
                 raise PipelineError(str(exc)) from None
     state = _load_state(out)
-    records = state.get("stages", {}) if state.get("scene") == _scene_digest(scene) else {}
+    records = state.get("stages", {}) if state.get("scene") == _scene_digest(scene, rotation=False) else {}
     results: dict = {}
     stale = False
     for i in range(first, last + 1):
@@ -250,8 +259,8 @@ def run_pipeline(scene_path: str | Path, out_dir: str | Path, opts: RunOptions |
         summary = RUNNERS[stage](scene, out, opts, ui)
         seconds = time.perf_counter() - t0
         records[stage] = _record(scene, stage, opts, out)
-        _save_state(out, {"scene": _scene_digest(scene), "scene_path": str(Path(scene_path).resolve()),
-                          "stages": records})
+        _save_state(out, {"scene": _scene_digest(scene, rotation=False),
+                          "scene_path": str(Path(scene_path).resolve()), "stages": records})
         results[stage] = {"status": "done", "seconds": seconds, "summary": summary}
         ui.done(stage, seconds, False)
         start = None  # after the first stage, resume rules apply again

@@ -10,11 +10,12 @@ The file format is documented in ``docs/scenes.md``.
 """
 
 from .load import load_scene, parse_scene, scene_from_dict
-from .model import (BUILTIN_MODELS, SCENE_FORMAT_VERSION, Constraint, Group, Keyframe, Scene, SceneError,
-                    SceneObject)
+from .model import (BUILTIN_MODELS, ROTATION_MODES, SCENE_FORMAT_VERSION, Constraint, Group, Keyframe, Scene,
+                    SceneError, SceneObject)
 
 __all__ = [
     "BUILTIN_MODELS",
+    "ROTATION_MODES",
     "SCENE_FORMAT_VERSION",
     "Constraint",
     "Group",

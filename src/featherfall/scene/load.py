@@ -23,7 +23,7 @@ from pydantic import BaseModel, ValidationError
 from ..database.trace import STYLES
 from ..geometry import Box, Cylinder, signed_distance
 from . import patterns
-from .model import BUILTIN_MODELS, Constraint, Group, Keyframe, Scene, SceneError, SceneObject
+from .model import BUILTIN_MODELS, ROTATION_MODES, Constraint, Group, Keyframe, Scene, SceneError, SceneObject
 from .schema import OBSTACLE_TABLES, TABLES, GroupTable, KeyframeTable
 
 _KEY_RE = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -332,6 +332,12 @@ class _Resolver:
                            f"nor an existing .obj file (looked for {str(full)!r})")
         return str(full.resolve())
 
+    def _rotation(self, loc: str, rotation: str | None) -> str | None:
+        if rotation is not None and rotation not in ROTATION_MODES:
+            self.fail(loc, f"unknown rotation model {rotation!r}; expected one of "
+                           f"{', '.join(map(repr, ROTATION_MODES))} (leave it out for the rotate command's mode)")
+        return rotation
+
     def _new_name(self, loc: str, name: str):
         if name in self.loc_of:
             self.fail(loc, f"duplicate object name {name!r} (also {self.loc_of[name]})")
@@ -341,17 +347,20 @@ class _Resolver:
         loc = f"object[{i}]"
         self._new_name(f"{loc}.name", ob.name)
         model = self._model(f"{loc}.model", ob.model)
+        rotation = self._rotation(f"{loc}.rotation", ob.rotation)
         self._check_frame(f"{loc}.start.frame", ob.start.frame)
         self._check_points(f"{loc}.start.position", ob.start.position, 0.5 * ob.size, "start ")
         self.loc_of[ob.name] = f"{loc}.start"
         return SceneObject(ob.name, model, float(ob.mass), float(ob.size), ob.start.frame,
-                           np.array(ob.start.position, float), np.array(ob.start.velocity, float))
+                           np.array(ob.start.position, float), np.array(ob.start.velocity, float),
+                           rotation=rotation)
 
     def _group(self, g: GroupTable, i: int) -> Group:
         loc = f"group[{i}]"
         if g.name in self.loc_of or any(o.group == g.name for o in self.objects):
             self.fail(f"{loc}.name", f"{g.name!r} is already the name of an object or group")
         model = self._model(f"{loc}.model", g.model)
+        rotation = self._rotation(f"{loc}.rotation", g.rotation)
         self._check_frame(f"{loc}.start_frame", g.start_frame)
         lo, hi = np.array(g.region.min, float), np.array(g.region.max, float)
         if np.any(hi < lo):
@@ -380,7 +389,7 @@ class _Resolver:
             self.fail(f"{loc}.region", str(e))
         for j, (n, p) in enumerate(zip(names, starts)):
             self.objects.append(SceneObject(n, model, float(g.mass), float(g.size), g.start_frame, p,
-                                            np.array(g.velocity, float), group=g.name))
+                                            np.array(g.velocity, float), group=g.name, rotation=rotation))
             self.loc_of[n] = f"{loc} (object {j})"
         return Group(g.name, tuple(names), (_ro(lo), _ro(hi)), patterns.min_spacing(starts), source=loc)
 

@@ -23,6 +23,12 @@ SCENE_FORMAT_VERSION = 1
 
 BUILTIN_MODELS = ("feather", "leaf", "maple")
 
+# Rotation load models a scene object may name (``rotation = ...``); the same as
+# ``featherfall.rotation.MODES`` (kept separate so the scene package does not import the
+# rotation package, which imports this one; a test checks they agree).  "paper" (§6) is the
+# default where neither the object nor the command names one.
+ROTATION_MODES = ("paper", "quasi-steady")
+
 ConstraintKind = Literal["position", "velocity", "path"]
 _KIND_ORDER = {"position": 0, "velocity": 1, "path": 2}
 
@@ -53,7 +59,9 @@ class SceneObject:
     ``"leaf"``, ``"maple"`` or the absolute path of an ``.obj`` mesh.  ``size`` is the
     longest extent in metres; ``clearance`` (size / 2) is the distance its
     centre keeps from obstacles.  ``group`` names the ``[[group]]`` that
-    spawned it, if any.
+    spawned it, if any.  ``rotation`` is the object's rotation load model
+    (``"paper"`` or ``"quasi-steady"``, see :mod:`featherfall.rotation.dynamics`), or None
+    when the scene file gives none (the rotate command's mode applies, "paper" by default).
     """
 
     name: str
@@ -64,6 +72,7 @@ class SceneObject:
     start_position: np.ndarray
     start_velocity: np.ndarray
     group: str | None = None
+    rotation: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "start_position", _frozen(self.start_position, (3,)))
@@ -79,7 +88,7 @@ class SceneObject:
         return self.model in BUILTIN_MODELS
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "name": self.name,
             "model": self.model,
             "mass": float(self.mass),
@@ -89,6 +98,9 @@ class SceneObject:
             "start_velocity": _vec(self.start_velocity),
             "group": self.group,
         }
+        if self.rotation is not None:  # only when set: scenes without the key keep their digests
+            d["rotation"] = self.rotation
+        return d
 
 
 @dataclass(frozen=True, eq=False)

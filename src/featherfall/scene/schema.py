@@ -47,6 +47,8 @@ def _exactly(n: int):
 Vec3 = Annotated[list[Coord], Field(max_length=64), _exactly(3)]
 Vel3 = Annotated[list[Speed], Field(max_length=64), _exactly(3)]
 Name = Annotated[str, Field(strict=True, min_length=1, max_length=200, pattern=r"^[^\x00-\x1f]+$")]
+# the name of a rotation load model; which names exist is checked in load.py (ROTATION_MODES)
+RotationName = Annotated[str, Field(strict=True, max_length=200)]
 
 
 class _Table(BaseModel):
@@ -74,6 +76,7 @@ class ObjectTable(_Table):
     mass: _num(gt=0.0, le=1.0e3)
     size: _num(gt=0.0, le=1.0e3)
     start: StartTable
+    rotation: RotationName | None = None  # rotation load model: "paper" or "quasi-steady"
 
 
 class ConstraintTable(_Table):
@@ -194,6 +197,7 @@ class GroupTable(_Table):
     region: RegionTable
     start_frame: Frame = 0
     velocity: Vel3 = [0.0, 0.0, 0.0]
+    rotation: RotationName | None = None  # as for ObjectTable, shared by the group's objects
 
 
 class BoxTable(_Table):
