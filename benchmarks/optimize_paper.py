@@ -1,6 +1,6 @@
 """Benchmark: the paper-scale spacetime optimisation (§7, Fig. 6) end to end.
 
-    python benchmarks/optimize_paper.py [--outer 3] [--iterations 2] [--window 30] [--out DIR]
+    python benchmarks/optimize_paper.py [--outer 3] [--iterations 1] [--object-rounds 3] [--window 30] [--out DIR]
 
 Scene ``scenes/letters25.toml``: 25 leaves of 5 particles (125 object particles) with 2744 gas
 particles (the paper: 2500 + 125), 300 frames, falling to spell "HI" on the ground.  Plans the
@@ -32,10 +32,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--outer", type=int, default=3)
-    ap.add_argument("--iterations", type=int, default=2)
+    ap.add_argument("--outer", type=int, default=OptimiseOptions.outer)
+    ap.add_argument("--iterations", type=int, default=OptimiseOptions.iterations)
     ap.add_argument("--window", type=int, default=30)
     ap.add_argument("--method", default="lbfgs")
+    ap.add_argument("--object-rounds", type=int, default=OptimiseOptions.object_rounds)
+    ap.add_argument("--path-radius", type=float, default=OptimiseOptions.path_radius)
+    ap.add_argument("--path-growth", type=float, default=OptimiseOptions.path_growth)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     scene = load_scene(ROOT / "scenes" / "letters25.toml")
@@ -43,7 +46,9 @@ def main() -> None:
     t0 = time.perf_counter()
     npz, _ = write_plan(plan_scene(scene, workers=2), out)
     t_plan = time.perf_counter() - t0
-    opts = OptimiseOptions(method=args.method, outer=args.outer, iterations=args.iterations, window=args.window)
+    opts = OptimiseOptions(method=args.method, outer=args.outer, iterations=args.iterations, window=args.window,
+                           object_rounds=args.object_rounds, path_radius=args.path_radius,
+                           path_growth=args.path_growth)
 
     def progress(d):
         print(f"  {time.perf_counter() - t0:7.1f} s  pass {d['outer'] + 1}  iteration {d['iteration']}  "
@@ -72,7 +77,7 @@ def main() -> None:
         "keyframes": keyframes, "moved_from_plan_max_m": float(moved.max()),
         "moved_from_plan_mean_m": float(moved.mean()), "coherence_before": sec["coherence_before"],
         "coherence_after": sec["coherence_after"], "vortices": len(sec["vortices"]),
-        "wind": sec.get("wind"), "accepted_rollouts": sec["accepted_rollouts"],
+        "wind": sec.get("wind"), "accepted_object_steps": sec.get("accepted_object_steps"), "accepted_rollouts": sec["accepted_rollouts"],
         "rejected_steps": sec["rejected_steps"], "notes": sec["notes"], "nproc": os.cpu_count(),
     }), flush=True)
 

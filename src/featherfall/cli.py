@@ -217,10 +217,11 @@ def optimize_cmd(
     out: Path = typer.Option(..., "--out", help="Output folder: optimized.npz, report.json (optimization)."),
     method: str = typer.Option("lbfgs", help="lbfgs | pgd"),
     outer: int = typer.Option(3, help="Alternations of vortex fitting and state optimisation."),
-    iterations: int = typer.Option(10, help="Iterations per alternation."),
+    iterations: int = typer.Option(1, help="Steps per window and alternation."),
     window: int = typer.Option(30, help="Optimise disjoint windows of this many frames in turn (0: all at once)."),
     gas_spacing: float = typer.Option(4.0 / 14, help="Gas particle spacing, m (4/14 m: 2744 in a 4 m cube)."),
     particles_per_object: int = typer.Option(5, help="Particles in each object's rigid cluster."),
+    object_rounds: int = typer.Option(3, help="Gauss-Newton candidates on the objects' paths per alternation (0: off)."),
 ) -> None:
     """Make the planned motion physically coherent: SPH gas and object particles, hard constraints,
     alternating vortex fitting (§5).  Ctrl-C writes the best iterate; a rerun resumes."""
@@ -231,7 +232,10 @@ def optimize_cmd(
 
     try:
         sc = load_scene(scene)
-        opts = OptimiseOptions(method=method, outer=outer, iterations=iterations, window=window or None)
+        if object_rounds < 0:
+            raise ValueError(f"--object-rounds must be >= 0, got {object_rounds}")
+        opts = OptimiseOptions(method=method, outer=outer, iterations=iterations, window=window or None,
+                               object_rounds=object_rounds)
     except (SceneError, ValueError) as exc:
         _fail(str(exc))
     if out.exists() and not out.is_dir():
@@ -339,24 +343,60 @@ def render_cmd(
                                                               "optimized.npz, else plan.npz)."),
     width: int = typer.Option(640, help="Pixels."),
     height: int = typer.Option(360, help="Pixels."),
+    stills: bool = typer.Option(False, "--stills", help="Also path-trace stills with Mitsuba 3 (optional: "
+                                                        "pip install mitsuba) into DIR/stills/frame_NNNN.png, "
+                                                        "twice the preview's width and height."),
+    stills_frames: Optional[str] = typer.Option(None, "--stills-frames", help="Frames of the stills, e.g. 0,150,299 "
+                                                                              "(default: the contact sheet's)."),
+    spp: int = typer.Option(64, "--spp", help="Stills: samples per pixel."),
 ) -> None:
-    """Redo the previews of a run: the video, the contact sheet and the trajectories picture."""
+    """Redo the previews of a run: the video, the contact sheet and the trajectories picture
+    (--stills: and high-quality stills with Mitsuba 3)."""
     from .pipeline import recorded_scene
     from .planning import PlanFileError
     from .render import render_outputs
 
     if not out.is_dir():
         _fail(f"{out}: not a folder")
+    frames = None
+    if stills_frames is not None:
+        if not stills:
+            _fail("--stills-frames: needs --stills")
+        try:
+            frames = [int(x) for x in stills_frames.split(",") if x.strip()]
+        except ValueError:
+            _fail(f"--stills-frames: expected frame numbers separated by commas, e.g. 0,150,299; got {stills_frames!r}")
+        if not frames:
+            _fail(f"--stills-frames: no frame numbers in {stills_frames!r}")
+    if spp < 1:
+        _fail(f"--spp: must be >= 1, got {spp}")
     scene = scene or recorded_scene(out)
     if scene is None:
         _fail(f"{out / 'run.json'}: no scene recorded; give --scene SCENE.toml")
     sc = _scene_and_out(scene)
+    if stills:  # fail before the previews when Mitsuba is missing or a frame is out of range
+        from .render.stills import check_stills
+
+        try:
+            check_stills(out, sc, in_path, frames)
+        except (PlanFileError, ValueError) as exc:
+            _fail(" ".join(str(exc).split()))
     try:
         info = render_outputs(out, sc, in_path, width=width, height=height)
     except (PlanFileError, ValueError) as exc:
         _fail(" ".join(str(exc).split()))
     typer.echo(f"wrote {out / 'preview.mp4'} ({info['frames']} frames, {info['backend']} backend, "
                f"{info['fps_rendered']:.0f} frames/s), {out / 'contact_sheet.png'}, {out / 'trajectories.png'}")
+    if stills:
+        from .render.stills import render_stills
+
+        try:
+            st = render_stills(out, sc, in_path, frames, width=2 * width, height=2 * height, spp=spp)
+        except (PlanFileError, ValueError) as exc:
+            _fail(" ".join(str(exc).split()))
+        typer.echo(f"wrote {len(st['paths'])} stills in {out / 'stills'} ({st['width']}x{st['height']}, {spp} spp, "
+                   f"Mitsuba {st['variant']}, {st['seconds_per_still']:.1f} s each): "
+                   + ", ".join(Path(p).name for p in st["paths"]))
 
 
 @app.command("run")
@@ -369,10 +409,11 @@ def run_cmd(
     db: Optional[Path] = typer.Option(None, "--db", help="Motion database (default: the shipped one of the style)."),
     workers: int = typer.Option(1, help="Objects planned in parallel by this many processes."),
     outer: int = typer.Option(3, help="Optimisation: alternations of force fitting and state optimisation."),
-    iterations: int = typer.Option(10, help="Optimisation: steps per window and pass."),
+    iterations: int = typer.Option(1, help="Optimisation: steps per window and pass."),
     window: int = typer.Option(30, help="Optimisation: frames per window (0: all at once)."),
     gas_spacing: float = typer.Option(4.0 / 14, help="Optimisation: gas particle spacing, m."),
     particles_per_object: int = typer.Option(5, help="Optimisation: particles per object."),
+    object_rounds: int = typer.Option(3, help="Optimisation: Gauss-Newton candidates on the objects' paths per pass."),
     mode: str = typer.Option("paper", help="Rotation: paper | quasi-steady, for objects without a rotation key."),
     width: int = typer.Option(640, help="Preview width, pixels."),
     height: int = typer.Option(360, help="Preview height, pixels."),
@@ -386,9 +427,11 @@ def run_cmd(
         _fail(f"--mode: must be one of {' | '.join(MODES)}, got {mode!r}")
     if workers < 1:
         _fail(f"--workers: must be >= 1, got {workers}")
+    if object_rounds < 0:
+        _fail(f"--object-rounds: must be >= 0, got {object_rounds}")
     opts = RunOptions(db=str(db) if db else None, workers=workers, outer=outer, iterations=iterations,
                       window=window, gas_spacing=gas_spacing, particles_per_object=particles_per_object,
-                      rotation_mode=mode, width=width, height=height)
+                      object_rounds=object_rounds, rotation_mode=mode, width=width, height=height)
     try:
         with _RichProgress() as prog:
             def start(name, i, n):

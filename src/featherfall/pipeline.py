@@ -49,17 +49,18 @@ class RunOptions:
     time_limit: float = 5.0
     method: str = "lbfgs"
     outer: int = 3
-    iterations: int = 10
+    iterations: int = 1
     window: int = 30
     gas_spacing: float = 4.0 / 14
     particles_per_object: int = 5
+    object_rounds: int = 3
     rotation_mode: str = "paper"
     width: int = 640
     height: int = 360
 
     def for_stage(self, stage: str) -> dict:
         keys = {"plan": ("db", "time_limit"), "optimize": ("method", "outer", "iterations", "window", "gas_spacing",
-                                                          "particles_per_object"),
+                                                          "particles_per_object", "object_rounds"),
                 "rotate": ("rotation_mode",), "export": (), "render": ("width", "height")}[stage]
         d = asdict(self)
         return {k: d[k] for k in keys}
@@ -143,7 +144,8 @@ def _stage_optimize(scene, out: Path, opts: RunOptions, ui: StageUI) -> str:
     from .spacetime.run import run_optimisation
     from .spacetime.solver import OptimiseOptions
 
-    o = OptimiseOptions(method=opts.method, outer=opts.outer, iterations=opts.iterations, window=opts.window or None)
+    o = OptimiseOptions(method=opts.method, outer=opts.outer, iterations=opts.iterations, window=opts.window or None,
+                        object_rounds=opts.object_rounds)
     try:
         sec = run_optimisation(scene, out / "plan.npz", out, o, gas_spacing=opts.gas_spacing,
                                particles_per_object=opts.particles_per_object, progress=ui.progress,

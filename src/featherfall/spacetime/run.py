@@ -135,6 +135,7 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
         "infeasible_constraints": infeasible_pairs(scene, problem.params.v_max),
         "wind": res.wind.to_dict() if res.wind is not None else None,
         "accepted_force_fields": res.accepted_fields,
+        "accepted_object_steps": res.accepted_object_steps,
         "rejected_steps": res.rejected_steps,
         "accepted_rollouts": res.accepted_rollouts,
         "notes": res.notes,

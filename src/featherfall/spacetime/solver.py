@@ -5,7 +5,9 @@ Outer passes (§5: "we alternate these two stages a few times"):
 1. vortex stage — estimate the forces the current motion needs beyond SPH and gravity, fit the
    parametric spacetime vortex to them on every object stretch annotated ``vortex`` (at least
    ``min_vortex_frames`` frames), and fix the fitted vortices as the external field;
-2. state stage — ``iterations`` steps of a projected method, with the planned path's influence
+2. object stage — up to ``object_rounds`` Gauss–Newton candidates on the objects' paths with
+   the air held fixed (``objectstep``), each kept only if E falls;
+3. state stage — ``iterations`` steps of a projected method, with the planned path's influence
    as position balls of growing radius (dropped once large, §5), the hard constraints projected
    last so they always hold.
 
@@ -58,7 +60,7 @@ class OptimiseOptions:
     w: int = 3  # E_c temporal half-window, frames
     method: str = "lbfgs"
     outer: int = 3
-    iterations: int = 10
+    iterations: int = 1
     window: int | None = 30
     memory: int = 8
     min_vortex_frames: int = 10
@@ -69,11 +71,15 @@ class OptimiseOptions:
     wind_smoothness: float = 1e-3
     max_backtracks: int = 20
     rollout: bool = False
-    path_radius: float = 0.02  # planned path's ball radius in the first pass, m (§5)
-    path_growth: float = 2.0  # its growth per pass
+    path_radius: float = 0.05  # planned path's ball radius in the first pass, m (§5)
+    path_growth: float = 4.0  # its growth per pass (5 cm, 20 cm, then dropped)
     path_drop: float = 0.5  # dropped once larger than this, m
     rollout_impulse: bool = True
     blowup_speed: float = 50.0
+    object_rounds: int = 3  # Gauss-Newton candidates on the objects' paths per pass (objectstep)
+    object_iterations: int = 3  # least-squares evaluations of each candidate's solve
+    object_trust: float = 0.05  # trust region of one candidate: metres on centres ...
+    object_trust_velocity: float = 0.3  # ... and m/s on velocities
 
     def __post_init__(self) -> None:
         if self.method not in ("pgd", "lbfgs"):
@@ -105,6 +111,7 @@ class OptimiseResult:
     pass_starts: list[int] = field(default_factory=list)  # indices into cost where an outer pass began
     wind: "WindGrid | None" = None
     accepted_fields: int = 0  # force-field refits that lowered E and were kept
+    accepted_object_steps: int = 0  # object-stage candidates that lowered E and were kept
 
 
 class NeighbourOperators:
@@ -139,6 +146,8 @@ class Objective:
                  cache_frames: int = 1):
         self.p, self.o = problem, opts
         ext = (lambda j: external[j]) if external is not None else None
+        self.external = external
+        self.object_rows = np.concatenate(problem.members) if problem.members else np.zeros(0, np.int64)
         self.predictor = SPHPredictor(problem.m, problem.kind, problem.params, external=ext,
                                       cache_frames=cache_frames)
         self.smooth: SmoothnessTerm | None = None
@@ -188,8 +197,10 @@ class WindowCost:
     def _state(self, Xw, Vw, f):
         return (Xw[f - self.a], Vw[f - self.a]) if self.a <= f <= self.b else (self.X[f], self.V[f])
 
-    def evaluate(self, Xw: np.ndarray, Vw: np.ndarray, grad: bool = True):
-        """(cost, dcost/dXw, dcost/dVw, {term: local value}); cost inf when SPH blows up."""
+    def evaluate(self, Xw: np.ndarray, Vw: np.ndarray, grad: bool = True, keep: dict | None = None):
+        """(cost, dcost/dXw, dcost/dVw, {term: local value}); cost inf when SPH blows up.
+        ``keep``: a dict that receives, per transition j, the predicted positions and velocities
+        of the object particles (rows ``np.concatenate(members)``), for the object stage."""
         obj, a, b = self.obj, self.a, self.b
         pred, c1, c2 = obj.predictor, obj.w["E_x"], obj.w["E_v"]
         gX, gV = np.zeros_like(Xw), np.zeros_like(Vw)
@@ -209,6 +220,8 @@ class WindowCost:
             if not obj.sane(xt, vt):
                 obj.rejected += 1
                 return bad
+            if keep is not None:
+                keep[j] = (xt[obj.object_rows], vt[obj.object_rows])
             rx, rv = xt - x1, vt - v1
             ex += float(np.sum(rx * rx))
             ev += float(np.sum(rv * rv))
@@ -451,7 +464,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     cost, terms, cerr = [], [], []
     vortices: list[SpacetimeVortex] = []
     state = {"n": 0, "outer": start_outer}
-    counters = {"rollouts": 0, "rejected": 0, "fields": 0}
+    counters = {"rollouts": 0, "rejected": 0, "fields": 0, "objects": 0}
     notes: list[str] = []
     interrupted = False
     windows = _windows(F, opts.window)
@@ -479,11 +492,42 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     wind: WindGrid | None = None
     dt = problem.params.dt_frame
 
+    base: dict = {}  # the object particles' predictions at the current X, V and field ({} if stale)
+
     def fresh(vs, wd):
         o = Objective(problem, opts, external_field(vs, X, dt, wd), cache_frames=cache)
         o.refresh_neighbours(X, keep=cache + 4 * opts.w + 2)
-        e, _, _, parts = o.window(X, V, 0, F - 1).evaluate(X, V, grad=False)
+        keep: dict = {}
+        e, _, _, parts = o.window(X, V, 0, F - 1).evaluate(X, V, grad=False, keep=keep)
+        o.kept = keep
         return o, (_Totals(o, parts) if np.isfinite(e) else None)
+
+    def object_stage(cs):
+        """Gauss–Newton candidates on the objects' paths (objectstep), each kept only if the exact
+        E falls; X, V are updated in place."""
+        nonlocal totals, base
+        from .objectstep import object_step
+
+        for _ in range(opts.object_rounds):
+            if stop():
+                return
+            if not base:
+                base = {}
+                e0, _, _, p0 = obj.window(X, V, 0, F - 1).evaluate(X, V, grad=False, keep=base)
+                if not np.isfinite(e0):
+                    return
+                totals = _Totals(obj, p0)
+            cand = object_step(problem, X, V, base, obj.external, obj.w, opts.c32, opts.w, hard, cs,
+                               trust_x=opts.object_trust, trust_v=opts.object_trust_velocity,
+                               iterations=opts.object_iterations)
+            keep: dict = {}
+            e, _, _, parts = obj.window(cand.X, cand.V, 0, F - 1).evaluate(cand.X, cand.V, grad=False, keep=keep)
+            if not (np.isfinite(e) and e < totals.value):
+                return
+            X[:], V[:] = cand.X, cand.V
+            totals, base = _Totals(obj, parts), keep
+            counters["objects"] += 1
+            record(totals.value, totals.parts, X, V)
 
     try:
         for k in range(start_outer, opts.outer):
@@ -495,6 +539,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                 obj, totals = fresh(vortices, wind)
                 if totals is None:
                     raise FloatingPointError("the SPH prediction of the starting motion is not finite")
+                base = obj.kept
             record(totals.value, totals.parts, X, V, begin=True)  # the pass's start
             # force stage (the field's parameters are variables of S too): vortices fitted along
             # the vortex stretches, then the wind field to the rest of the needed force; they
@@ -524,6 +569,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                 del o_new
             if best is not None:
                 obj, totals, vortices, wind = best
+                base = obj.kept
                 counters["fields"] += 1
                 record(totals.value, totals.parts, X, V)
             elif candidates:
@@ -532,10 +578,13 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             del best
             balls = influence.balls(k, skip=pinned)
             cs = ConstraintSet(balls + hard.balls, hard.members, hard.weights)
+            if opts.object_rounds > 0:
+                object_stage(cs)
             for a, b in windows:
                 if stop():
                     break
                 _window_stage(obj, cs, X, V, a, b, opts, opts.iterations, totals, record, stop, counters)
+                base = {}
             if stop():
                 interrupted = True
                 break
@@ -546,4 +595,5 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     X, V = hard.project(X, V)
     return OptimiseResult(X, V, cost, terms, cerr, vortices, time.perf_counter() - t0, state["n"], interrupted,
                           state["outer"], notes, rejected_steps=counters["rejected"], accepted_rollouts=counters["rollouts"],
-                          pass_starts=pass_starts, wind=wind, accepted_fields=counters["fields"])
+                          pass_starts=pass_starts, wind=wind, accepted_fields=counters["fields"],
+                          accepted_object_steps=counters["objects"])

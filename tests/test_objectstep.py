@@ -1,0 +1,140 @@
+"""The object stage (spacetime.objectstep): Gauss–Newton candidates on the objects' paths.
+
+Truths: without gas the object model is the SPH predictor itself (gravity, symplectic Euler
+substeps), so from a wrong path the step must land on the exact free fall computed by
+``frame_step``; with gas the defect-corrected model must equal the exact object share of E at
+the current iterate; frames with exact constraints and the trust region are kept."""
+
+import numpy as np
+
+from featherfall.planning import plan_scene, write_plan
+from featherfall.planning.plan import Plan
+from featherfall.scene import parse_scene
+from featherfall.sph import SPHParams, frame_step, make_object_cluster
+from featherfall.spacetime.objectstep import object_step
+from featherfall.spacetime.problem import SOUND_MACH, OptimisationProblem
+from featherfall.spacetime.solver import Objective, OptimiseOptions, optimise
+from featherfall.spacetime.terms import temporal_mean_operator
+
+from conftest import constraint, feather_scene
+
+FRAMES = 16
+START = (2.0, 3.5, 2.0)
+
+
+def _free_fall():
+    p = SPHParams.for_spacing(4.0 / 14, mach=SOUND_MACH, dt_frame=1 / 30)
+    c = make_object_cluster(START, 0.2, 0.003, 5, 0)
+    x, v = c.x.copy(), np.zeros_like(c.x)
+    cs, vs = [x.mean(0)], [v.mean(0)]
+    for _ in range(FRAMES - 1):
+        x, v = frame_step(x, v, c.m, c.kind, p)
+        cs.append(x.mean(0))
+        vs.append(v.mean(0))
+    return np.array(cs), np.array(vs)
+
+
+def _problem(tmp_path, centres, velocities, extra=""):
+    scene = parse_scene(feather_scene("fall", FRAMES, {"a": START}, extra))
+    q = np.zeros((FRAMES, 1, 4))
+    q[..., 0] = 1
+    plan = Plan(["a"], 30.0, centres[:, None], velocities[:, None], q, np.zeros((FRAMES, 1), np.int8), {})
+    npz, _ = write_plan(plan, tmp_path)
+    return OptimisationProblem.from_plan(scene, npz, gas_spacing=None)
+
+
+def _predicted(prob, X, V, opts):
+    obj = Objective(prob, opts, None, cache_frames=2)
+    obj.refresh_neighbours(X)
+    keep = {}
+    e, _, _, parts = obj.window(X, V, 0, len(X) - 1).evaluate(X, V, grad=False, keep=keep)
+    return obj, keep, e
+
+
+def _step(prob, X, V, opts, **kw):
+    obj, keep, e = _predicted(prob, X, V, opts)
+    cs = prob.constraints
+    return obj, e, object_step(prob, X, V, keep, None, obj.w, opts.c32, opts.w, cs, cs, **kw)
+
+
+def test_from_a_wrong_path_the_step_finds_the_exact_free_fall(tmp_path):
+    fall_c, fall_v = _free_fall()
+    t = np.arange(FRAMES)[:, None] / 30.0
+    wrong_c = fall_c[0] + t * np.array([0.3, -0.5, 0.1])  # a straight glide: not a free fall
+    wrong_v = np.repeat(np.array([[0.3, -0.5, 0.1]]), FRAMES, axis=0)
+    wrong_v[0] = 0.0  # the start state is exact (the scene's start velocity)
+    prob = _problem(tmp_path, wrong_c, wrong_v)
+    opts = OptimiseOptions()
+    _, e0, res = _step(prob, prob.X0, prob.V0, opts, trust_x=10.0, trust_v=10.0, iterations=20)
+    assert e0 > 1.0
+    w = prob.constraints.weights[0]
+    c = np.einsum("k,fkd->fd", w, res.X[:, prob.members[0]])
+    u = np.einsum("k,fkd->fd", w, res.V[:, prob.members[0]])
+    np.testing.assert_allclose(c, fall_c, atol=1e-6)
+    np.testing.assert_allclose(u, fall_v, atol=1e-5)
+    _, _, e1 = _predicted(prob, res.X, res.V, opts)
+    assert e1 < 1e-8 * e0
+    assert res.model_after < 1e-8 * res.model_before
+
+
+def test_exact_constraints_and_the_trust_region_hold(tmp_path):
+    fall_c, fall_v = _free_fall()
+    end = fall_c[-1] + np.array([0.4, 0.3, 0.0])  # reachable only by departing from the free fall
+    prob = _problem(tmp_path, fall_c, fall_v, constraint("a", FRAMES - 1, position=tuple(end)))
+    X, V = prob.constraints.project(prob.X0, prob.V0)
+    opts = OptimiseOptions()
+    _, e0, res = _step(prob, X, V, opts, trust_x=0.02, trust_v=0.1, iterations=5)
+    w = prob.constraints.weights[0]
+    idx = prob.members[0]
+    c0, c1 = (np.einsum("k,fkd->fd", w, A[:, idx]) for A in (X, res.X))
+    u0, u1 = (np.einsum("k,fkd->fd", w, A[:, idx]) for A in (V, res.V))
+    np.testing.assert_allclose(c1[-1], end, atol=1e-12)
+    np.testing.assert_array_equal(c1[0], c0[0])
+    np.testing.assert_array_equal(u1[0], u0[0])
+    assert np.max(np.abs(c1 - c0)) <= 0.02 + 1e-12
+    assert np.max(np.abs(u1 - u0)) <= 0.1 + 1e-12
+    assert 0 < res.max_move <= 0.02 + 1e-12
+    assert res.model_after < res.model_before
+    _, _, e1 = _predicted(prob, res.X, res.V, opts)
+    assert e1 < e0  # the model's decrease is a decrease of the exact E here
+
+
+def test_with_gas_the_model_is_exact_at_the_current_iterate(tmp_path):
+    """Σ over objects of the model's cost at z0 = the objects' exact share of c1 E_x + c2 E_v and
+    of E_c's temporal part (drag, pressure and walls all included through the defect term)."""
+    scene = parse_scene(SMALL)
+    npz, _ = write_plan(plan_scene(scene), tmp_path)
+    prob = OptimisationProblem.from_plan(scene, npz, gas_spacing=1.0, particles_per_object=3)
+    X, V = prob.constraints.project(prob.X0, prob.V0)
+    opts = OptimiseOptions()
+    obj, keep, _ = _predicted(prob, X, V, opts)
+    rows = np.concatenate(prob.members)
+    F = len(X)
+    sph = sum(obj.w["E_x"] * np.sum((keep[j][0] - X[j, rows]) ** 2)
+              + obj.w["E_v"] * np.sum((keep[j][1] - V[j, rows]) ** 2) for j in range(1, F))
+    T = temporal_mean_operator(F, opts.w)
+    has = (T.getnnz(axis=1) > 0)[:, None]
+    temporal = 0.0
+    for i in rows:
+        r = np.where(has, V[:, i] - T @ V[:, i], 0.0)
+        temporal += float(np.sum(r * r))
+    expected = sph + obj.w["E_c"] * opts.c32 * temporal
+    res = object_step(prob, X, V, keep, None, obj.w, opts.c32, opts.w, prob.constraints, prob.constraints,
+                      iterations=3)
+    np.testing.assert_allclose(res.model_before, expected, rtol=1e-9)
+    assert res.model_after < res.model_before
+
+
+SMALL = feather_scene("small", 24, {"a": (1.5, 3.0, 1.5), "b": (2.5, 3.0, 2.5)},
+                      constraint("a", 23, position=(1.6, 2.5, 1.7))
+                      + constraint("b", 23, position=(2.4, 2.4, 2.6), radius=0.05), seed=4)
+
+
+def test_the_object_stage_in_the_solver_is_monotone_and_keeps_constraints(tmp_path):
+    scene = parse_scene(SMALL)
+    npz, _ = write_plan(plan_scene(scene), tmp_path)
+    prob = OptimisationProblem.from_plan(scene, npz, gas_spacing=1.0, particles_per_object=3)
+    res = optimise(prob, OptimiseOptions(outer=2, iterations=1, object_rounds=2))
+    assert res.accepted_object_steps >= 1
+    assert all(b <= a for a, b in zip(res.cost, res.cost[1:]))
+    assert max(v["excess"] for v in prob.constraints.violations(res.X, res.V)) <= 1e-9
