@@ -5,6 +5,8 @@
 * rotation: `rotate_object` for one leaf mesh along a 300-frame planned path (the letters
   scene's first leaf), both modes; goal ≤ 1 s per object per 300 frames.  The mesh is built once
   outside the timing (it is shared by every object of a model).
+* the quasi-steady loads' fused Numba kernel against the same loads written with NumPy arrays
+  (the previous implementation), side by side: ``rotate_object`` with each;
 * previews: `render_frames` of the 25 leaves of `scenes/letters25.toml` at 640×360, 60 frames,
   GL (EGL; Mesa's llvmpipe here) and the CPU fallback; goal ≥ 20 frames/s.
 Prints one JSON line per case (medians).
@@ -29,6 +31,18 @@ from featherfall.scene import load_scene
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _numpy_plate_loads(centroids, normals, areas, R, v, omega, rho, c_n, c_t):
+    """The quasi-steady per-triangle loads with NumPy arrays (the reference for the kernel)."""
+    r, n = centroids @ R.T, normals @ R.T
+    w = v + np.cross(omega, r)
+    wn = np.einsum("ij,ij->i", w, n)
+    k = -0.5 * rho * areas * np.sqrt(np.einsum("ij,ij->i", w, w))
+    fn = (k * c_n * wn)[:, None] * n
+    ft = (k * c_t)[:, None] * (w - wn[:, None] * n)
+    f = fn + ft
+    return f.sum(axis=0), np.cross(r, f).sum(axis=0), fn.sum(axis=0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
@@ -47,6 +61,22 @@ def main() -> None:
             times.append(time.perf_counter() - t0)
         print(json.dumps({"case": "rotate_object", "mode": mode, "frames": len(vel), "triangles": len(mesh.faces),
                           "seconds_median": float(np.median(times)), "goal_seconds": 1.0}), flush=True)
+        if mode == "quasi-steady":
+            from featherfall.rotation import dynamics
+
+            fused = dynamics._plate_loads
+            dynamics._plate_loads = _numpy_plate_loads
+            try:
+                ref = []
+                for _ in range(args.repeats):
+                    t0 = time.perf_counter()
+                    rotate_object(mesh, scene.objects[0].mass, vel, scene.fps, params)
+                    ref.append(time.perf_counter() - t0)
+            finally:
+                dynamics._plate_loads = fused
+            print(json.dumps({"case": "rotate_object", "mode": mode, "loads": "numpy reference",
+                              "seconds_median": float(np.median(ref)),
+                              "ratio_to_kernel": float(np.median(ref) / np.median(times))}), flush=True)
     meshes = [model_mesh(o.model, o.size, seed=scene.seed) for o in scene.objects]
     q = np.zeros(plan.positions.shape[:2] + (4,))
     q[..., 0] = 1.0

@@ -51,6 +51,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+import numba as nb
 import numpy as np
 
 from ..models import Mesh
@@ -109,6 +110,46 @@ def _qstep(q: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
     return out / math.sqrt(out @ out)
 
 
+@nb.njit(cache=True)
+def _plate_loads(centroids, normals, areas, R, v, omega, rho, c_n, c_t):
+    """The per-triangle normal and tangential drag of the quasi-steady mode, summed in one pass:
+    (force (3,), torque (3,) about the centre of mass, normal force (3,)).  Triangle i at
+    r = R cᵢ with normal n = R nᵢ meets the air at w = v + ω × r and feels
+    −½ ρ Aᵢ |w| (c_n (w·n) n + c_t (w − (w·n) n))."""
+    force = np.zeros(3)
+    torque = np.zeros(3)
+    fnorm = np.zeros(3)
+    for i in range(centroids.shape[0]):
+        r0 = R[0, 0] * centroids[i, 0] + R[0, 1] * centroids[i, 1] + R[0, 2] * centroids[i, 2]
+        r1 = R[1, 0] * centroids[i, 0] + R[1, 1] * centroids[i, 1] + R[1, 2] * centroids[i, 2]
+        r2 = R[2, 0] * centroids[i, 0] + R[2, 1] * centroids[i, 1] + R[2, 2] * centroids[i, 2]
+        n0 = R[0, 0] * normals[i, 0] + R[0, 1] * normals[i, 1] + R[0, 2] * normals[i, 2]
+        n1 = R[1, 0] * normals[i, 0] + R[1, 1] * normals[i, 1] + R[1, 2] * normals[i, 2]
+        n2 = R[2, 0] * normals[i, 0] + R[2, 1] * normals[i, 1] + R[2, 2] * normals[i, 2]
+        w0 = v[0] + omega[1] * r2 - omega[2] * r1
+        w1 = v[1] + omega[2] * r0 - omega[0] * r2
+        w2 = v[2] + omega[0] * r1 - omega[1] * r0
+        speed = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        wn = w0 * n0 + w1 * n1 + w2 * n2
+        k = -0.5 * rho * areas[i] * speed
+        a = k * c_n * wn
+        b = k * c_t
+        fn0, fn1, fn2 = a * n0, a * n1, a * n2
+        f0 = fn0 + b * (w0 - wn * n0)
+        f1 = fn1 + b * (w1 - wn * n1)
+        f2 = fn2 + b * (w2 - wn * n2)
+        force[0] += f0
+        force[1] += f1
+        force[2] += f2
+        torque[0] += r1 * f2 - r2 * f1
+        torque[1] += r2 * f0 - r0 * f2
+        torque[2] += r0 * f1 - r1 * f0
+        fnorm[0] += fn0
+        fnorm[1] += fn1
+        fnorm[2] += fn2
+    return force, torque, fnorm
+
+
 class AirLoads:
     """Air loads on one mesh (body frame: vertices about the centre of mass) under ``params``."""
 
@@ -117,9 +158,9 @@ class AirLoads:
         self.vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
         tri = self.vertices[self.faces]
-        self.centroids = tri.mean(axis=1)
-        self.areas = mesh.triangle_areas()
-        self.normals = mesh.face_normals()
+        self.centroids = np.ascontiguousarray(tri.mean(axis=1))
+        self.areas = np.ascontiguousarray(mesh.triangle_areas(), dtype=np.float64)
+        self.normals = np.ascontiguousarray(mesh.face_normals(), dtype=np.float64)
         self.area = float(self.areas.sum())
         c = self.areas @ self.centroids / self.area
         d = self.centroids - c
@@ -136,16 +177,10 @@ class AirLoads:
         if p.mode == "paper":
             tau, force, _ = drag_torque(self.vertices, self.faces, v, R=R, c_d=p.c_d, rho=p.rho, pixels=p.pixels)
             return force, tau
-        r = self.centroids @ R.T
-        n = self.normals @ R.T
-        w = v + np.cross(omega, r)
-        speed = np.sqrt(np.einsum("ij,ij->i", w, w))
-        wn = np.einsum("ij,ij->i", w, n)
-        k = -0.5 * p.rho * self.areas * speed
-        fn = (k * p.c_n * wn)[:, None] * n
-        ft = (k * p.c_t)[:, None] * (w - wn[:, None] * n)
-        force = (fn + ft).sum(axis=0)
-        torque = np.cross(r, fn + ft).sum(axis=0)
+        force, torque, fn_sum = _plate_loads(self.centroids, self.normals, self.areas,
+                                             np.ascontiguousarray(R, dtype=np.float64),
+                                             np.asarray(v, dtype=np.float64), np.asarray(omega, dtype=np.float64),
+                                             float(p.rho), float(p.c_n), float(p.c_t))
         vs = math.sqrt(v @ v)
         if vs > 1e-9:
             N = R @ self.plate_normal
@@ -159,7 +194,7 @@ class AirLoads:
                 if p.cop_shift:
                     alpha = math.asin(min(1.0, abs(vn) / vs))
                     s = 0.25 * chord * (1.0 - 2.0 * alpha / math.pi)
-                    torque = torque + np.cross(s * chat, fn.sum(axis=0))
+                    torque = torque + np.cross(s * chat, fn_sum)
                 if p.c_r:
                     om_par = omega - (omega @ N) * N
                     force = force + 0.5 * p.rho * p.c_r * chord * self.area * np.cross(om_par, v)
