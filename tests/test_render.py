@@ -6,7 +6,7 @@ from PIL import Image
 
 from featherfall.models import Mesh, model_mesh
 from featherfall.planning.plan import save_plan_file
-from featherfall.render import (RenderError, frame_domain, frame_objects, quat_to_matrix, render_frames, render_outputs,
+from featherfall.render import (RenderError, frame_domain, frame_objects, occluded_fraction, preview_camera, quat_to_matrix, render_frames, render_outputs,
                                 video_info, write_video)
 from featherfall.scene import parse_scene
 
@@ -111,7 +111,7 @@ def test_leaf_pixels_differ_from_background(tiny, backend):
     fr = render_frames(scene, scene.object_names, pos, ori, meshes, frames=[f], backend=backend)
     img = next(fr).astype(int)
     fr.close()
-    cam = frame_objects(scene.domain, pos, 640, 360)  # the default camera frames where the objects go
+    cam = preview_camera(scene, pos, 640, 360)  # the default camera frames where the objects go
     assert np.allclose(fr.camera.view_proj, cam.view_proj)
     empty = render_frames(scene, [], np.zeros((FRAMES, 0, 3)), np.zeros((FRAMES, 0, 4)), [], frames=[f],
                           backend=backend, camera=cam)
@@ -179,7 +179,7 @@ def test_texture_orientation_and_cutout(tiny, backend):
 
 def test_default_camera_frames_the_objects_paths_and_the_ground(tiny):
     scene, out, pos = tiny[:3]
-    cam = frame_objects(scene.domain, pos, 640, 360)
+    cam = preview_camera(scene, pos, 640, 360)
     px, depth = cam.project(pos.reshape(-1, 3))
     assert np.all(depth > cam.near) and np.all((px >= 0) & (px <= [640, 360]))
     whole = frame_domain(scene.domain[0], scene.domain[1], 640, 360)
@@ -227,3 +227,33 @@ def test_write_video_odd_size_is_padded_even(tmp_path):
     assert (v["frames"], v["width"], v["height"], v["codec"]) == (5, 52, 36, "h264")
     with pytest.raises(RenderError):
         write_video(tmp_path / "none.mp4", iter([]), 10)
+
+
+def test_the_preview_camera_looks_past_walls_that_hide_the_path():
+    """A wall between the default view and a path behind it: the default view hides all of it
+    (checked by the occlusion test against an exact ray-box answer), the chosen view none."""
+    from featherfall.geometry import Box
+
+    domain = (np.zeros(3), np.full(3, 4.0))
+    path = np.stack([np.linspace(1.0, 3.0, 50), np.full(50, 1.0), np.full(50, 1.0)], axis=1)
+    default = frame_objects(domain, path, 640, 360)
+    # a wall just in front of the path, towards the default eye, tall and wide enough to cover it
+    towards = default.eye - path.mean(axis=0)
+    towards[1] = 0.0
+    towards /= np.linalg.norm(towards)
+    mid = path.mean(axis=0) + 0.3 * towards
+    n = np.abs(towards)
+    half = np.where(n > 0.7, 0.05, 3.0)
+    wall = Box(tuple(np.maximum(mid - half, -10)), tuple(np.r_[mid[0] + half[0], 2.2, mid[2] + half[2]]))
+    assert occluded_fraction(default.eye, path, [wall]) == 1.0
+    for p in path[::7]:  # the exact slab test agrees: every segment eye -> point crosses the box
+        d = p - default.eye
+        with np.errstate(divide="ignore"):
+            t1, t2 = (np.array(wall.lower) - default.eye) / d, (np.array(wall.upper) - default.eye) / d
+        assert np.max(np.minimum(t1, t2)) < min(np.min(np.maximum(t1, t2)), 1.0)
+    cam = frame_objects(domain, path, 640, 360, obstacles=[wall])
+    assert occluded_fraction(cam.eye, path, [wall]) == 0.0
+    px, depth = cam.project(path)
+    assert np.all(depth > cam.near) and np.all((px >= 0) & (px <= [640, 360]))
+    # with nothing in the way, the default view stays
+    assert np.allclose(frame_objects(domain, path, 640, 360, obstacles=[]).eye, default.eye)

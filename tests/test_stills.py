@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 
 from featherfall.planning.plan import save_plan_file
-from featherfall.render import RenderError, frame_objects
+from featherfall.render import RenderError, preview_camera
 from featherfall.render.stills import load_mitsuba, render_stills
 from featherfall.scene import parse_scene
 
@@ -62,7 +62,7 @@ def test_still_files_and_size(one_leaf, two_stills):
 def test_leaf_shows_where_the_preview_camera_projects_it(one_leaf, two_stills):
     scene, _, pos = one_leaf
     info, (at_p, at_q) = two_stills
-    cam = frame_objects(scene.domain, pos, W, H)          # the previews' camera
+    cam = preview_camera(scene, pos, W, H)                # the previews' camera
     assert np.allclose(info["camera"].view_proj, cam.view_proj)
 
     def patch(img, point):

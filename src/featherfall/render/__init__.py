@@ -9,12 +9,13 @@ or, when no GL context can be created, from a NumPy z-buffer rasteriser.  Option
 stills of the same shot: :func:`featherfall.render.stills.render_stills` (Mitsuba 3).
 """
 
-from .camera import Camera, frame_domain, frame_objects, look_at, model_matrix, perspective, quat_to_matrix
+from .camera import (Camera, frame_domain, frame_objects, look_at, model_matrix, occluded_fraction, perspective,
+                     preview_camera, quat_to_matrix)
 from .frames import BACKENDS, Frames, render_frames
 from .outputs import (INPUT_NAMES, RenderError, render_outputs, video_info, write_contact_sheet,
                       write_trajectories_png, write_video)
 from .stills import render_stills
 
-__all__ = ["BACKENDS", "Camera", "Frames", "INPUT_NAMES", "RenderError", "frame_domain", "frame_objects", "look_at", "model_matrix",
+__all__ = ["BACKENDS", "Camera", "Frames", "INPUT_NAMES", "RenderError", "frame_domain", "frame_objects", "look_at", "model_matrix", "occluded_fraction", "preview_camera",
            "perspective", "quat_to_matrix", "render_frames", "render_outputs", "render_stills", "video_info", "write_contact_sheet",
            "write_trajectories_png", "write_video"]

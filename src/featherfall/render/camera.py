@@ -146,11 +146,40 @@ def frame_domain(lower, upper, width: int, height: int, *, fovy_deg: float = FOV
                   near=near, far=far)
 
 
-def frame_objects(domain, positions, width: int, height: int, *, pad: float = 0.4, **kw) -> Camera:
+def occluded_fraction(eye, points, obstacles, samples: int = 48) -> float:
+    """Share of ``points`` (n, 3) hidden from ``eye`` by the obstacles: a point is hidden when
+    the segment to it passes through any obstacle (signed distance < 0 at one of ``samples``
+    points along it, the last 2 % of the way left out so a point touching a wall still counts
+    as seen)."""
+    from ..geometry import signed_distance
+
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0 or not obstacles:
+        return 0.0
+    t = np.linspace(0.0, 0.98, samples)
+    e = np.asarray(eye, dtype=np.float64)
+    along = e + t[None, :, None] * (p[:, None, :] - e)
+    d = signed_distance(list(obstacles), along.reshape(-1, 3)).reshape(len(p), samples)
+    return float(np.mean(np.any(d < 0.0, axis=1)))
+
+
+#: The views tried when obstacles could hide the objects: azimuths every 45° from the default,
+#: at the default elevation and two higher ones (looking down over walls).
+VIEW_AZIMUTHS = tuple(AZIMUTH_DEG + 45.0 * k for k in range(8))
+VIEW_ELEVATIONS = (ELEVATION_DEG, 40.0, 60.0)
+
+
+def frame_objects(domain, positions, width: int, height: int, *, pad: float = 0.4, obstacles=(),
+                  **kw) -> Camera:
     """The preview camera framing where the objects go rather than the whole domain: the box of
     every object position over the frames, ``pad`` metres wider on each side and reaching down
     to the ground, clipped to the domain (:func:`frame_domain` of that box).  A 12 cm leaf in a
-    4 m domain is a few pixels across when the camera frames the domain."""
+    4 m domain is a few pixels across when the camera frames the domain.
+
+    With ``obstacles`` (and no ``azimuth_deg``/``elevation_deg`` asked for), the view is the one
+    of :data:`VIEW_AZIMUTHS` × :data:`VIEW_ELEVATIONS` that hides the least of the objects'
+    path behind them (:func:`occluded_fraction` of up to 400 path points), the default raised
+    3/4 view when it is as good as any: the maze's walls otherwise hide its feather."""
     lo, hi = (np.asarray(a, dtype=np.float64) for a in domain)
     p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     p = p[np.all(np.isfinite(p), axis=1)]
@@ -160,4 +189,21 @@ def frame_objects(domain, positions, width: int, height: int, *, pad: float = 0.
     bhi = np.minimum(p.max(axis=0) + pad, hi)
     blo[1] = lo[1]  # keep the ground in view
     bhi = np.maximum(bhi, blo + 1e-3)
-    return frame_domain(blo, bhi, width, height, **kw)
+    obstacles = list(obstacles or ())
+    if not obstacles or "azimuth_deg" in kw or "elevation_deg" in kw:
+        return frame_domain(blo, bhi, width, height, **kw)
+    sample = p[np.linspace(0, len(p) - 1, min(len(p), 400)).astype(int)]
+    best, best_score = None, np.inf
+    for el in VIEW_ELEVATIONS:
+        for az in VIEW_AZIMUTHS:
+            cam = frame_domain(blo, bhi, width, height, azimuth_deg=az, elevation_deg=el, **kw)
+            score = occluded_fraction(cam.eye, sample, obstacles)
+            if score < best_score - 1e-9:  # strictly better: ties keep the earlier (default first)
+                best, best_score = cam, score
+    return best
+
+
+def preview_camera(scene, positions, width: int, height: int) -> Camera:
+    """The camera of a scene's previews and stills: :func:`frame_objects` over the objects'
+    positions (frames, objects, 3), avoiding the scene's obstacles."""
+    return frame_objects(scene.domain, positions, width, height, obstacles=scene.obstacles)

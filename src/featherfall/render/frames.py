@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from . import shapes
-from .camera import Camera, frame_objects
+from .camera import Camera, preview_camera
 
 BACKENDS = ("auto", "gl", "cpu")
 #: 4x MSAA on by default only where the GL renderer is a real GPU; llvmpipe renders without it
@@ -97,7 +97,7 @@ def render_frames(scene, names, positions, orientations, meshes, width: int = 64
     one mesh for all); the same Mesh object given twice is uploaded once.  ``backend``: "gl"
     (moderngl on EGL; raises if no context can be made), "cpu" (NumPy rasteriser) or "auto"
     (GL when a context can be created, else CPU).  ``msaa``: samples for GL (default 4 on a GPU,
-    0 on llvmpipe).  ``camera``: default :func:`frame_objects`, framing where the objects go.
+    0 on llvmpipe).  ``camera``: default :func:`preview_camera`, framing where the objects go, seen past the obstacles.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend {backend!r}: expected one of {', '.join(BACKENDS)}")
@@ -114,7 +114,7 @@ def render_frames(scene, names, positions, orientations, meshes, width: int = 64
         raise ValueError(f"orientations must be {positions.shape[:2] + (4,)}, got {orientations.shape}")
     mesh_list = _mesh_list(names, meshes)
     colours = [_colour_of(scene, nm, m) for nm, m in zip(names, mesh_list)]
-    cam = camera or frame_objects(scene.domain, positions, width, height)
+    cam = camera or preview_camera(scene, positions, width, height)
     idx = range(len(positions)) if frames is None else [int(f) for f in frames]
     reason = None
     if backend in ("auto", "gl"):

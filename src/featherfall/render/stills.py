@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from . import shapes
-from .camera import SUN_DIRECTION, Camera, frame_objects, quat_to_matrix
+from .camera import SUN_DIRECTION, Camera, preview_camera, quat_to_matrix
 from .gl import HAZE
 from .outputs import RenderError, _input_file, _writable_folder, sheet_indices
 
@@ -400,7 +400,7 @@ def render_stills(out_dir, scene, animation_path=None, frames=None, width: int =
             cache[key] = model_mesh(obj.model, obj.size, seed=scene.seed)
         mesh_list.append(cache[key])
     colours = [_colour_of(scene, nm, m) for nm, m in zip(names, mesh_list)]
-    camera = frame_objects(scene.domain, positions, width, height)
+    camera = preview_camera(scene, positions, width, height)
     from PIL import Image
 
     paths = []
