@@ -31,18 +31,6 @@ from featherfall.scene import load_scene
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _numpy_plate_loads(centroids, normals, areas, R, v, omega, rho, c_n, c_t):
-    """The quasi-steady per-triangle loads with NumPy arrays (the reference for the kernel)."""
-    r, n = centroids @ R.T, normals @ R.T
-    w = v + np.cross(omega, r)
-    wn = np.einsum("ij,ij->i", w, n)
-    k = -0.5 * rho * areas * np.sqrt(np.einsum("ij,ij->i", w, w))
-    fn = (k * c_n * wn)[:, None] * n
-    ft = (k * c_t)[:, None] * (w - wn[:, None] * n)
-    f = fn + ft
-    return f.sum(axis=0), np.cross(r, f).sum(axis=0), fn.sum(axis=0)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
@@ -65,7 +53,7 @@ def main() -> None:
             from featherfall.rotation import dynamics
 
             fused = dynamics._plate_loads
-            dynamics._plate_loads = _numpy_plate_loads
+            dynamics._plate_loads = dynamics.plate_loads_reference
             try:
                 ref = []
                 for _ in range(args.repeats):

@@ -42,3 +42,22 @@ def tiny_db(tmp_path_factory):
     out = tmp_path_factory.mktemp("db") / "tiny.npz"
     build_database(make_config("tiny"), out, workers=0)
     return out
+
+
+def free_fall_path(frames, start=(2.0, 3.5, 2.0), size=0.2, mass=0.003, particles=5):
+    """Centres and velocities (frames, 3) of a rigid cluster falling from rest under gravity
+    alone, by the optimisation problem's own SPH predictor (open space, no gas)."""
+    import numpy as np
+
+    from featherfall.sph import SPHParams, frame_step, make_object_cluster
+    from featherfall.spacetime.problem import SOUND_MACH
+
+    p = SPHParams.for_spacing(4.0 / 14, mach=SOUND_MACH, dt_frame=1 / 30)
+    c = make_object_cluster(start, size, mass, particles, 0)
+    x, v = c.x.copy(), np.zeros_like(c.x)
+    centres, vels = [x.mean(0)], [v.mean(0)]
+    for _ in range(frames - 1):
+        x, v = frame_step(x, v, c.m, c.kind, p)
+        centres.append(x.mean(0))
+        vels.append(v.mean(0))
+    return np.array(centres), np.array(vels)

@@ -10,28 +10,19 @@ import numpy as np
 from featherfall.planning import plan_scene, write_plan
 from featherfall.planning.plan import Plan
 from featherfall.scene import parse_scene
-from featherfall.sph import SPHParams, frame_step, make_object_cluster
 from featherfall.spacetime.objectstep import object_step
-from featherfall.spacetime.problem import SOUND_MACH, OptimisationProblem
+from featherfall.spacetime.problem import OptimisationProblem
 from featherfall.spacetime.solver import Objective, OptimiseOptions, optimise
 from featherfall.spacetime.terms import temporal_mean_operator
 
-from conftest import constraint, feather_scene
+from conftest import constraint, feather_scene, free_fall_path
 
 FRAMES = 16
 START = (2.0, 3.5, 2.0)
 
 
 def _free_fall():
-    p = SPHParams.for_spacing(4.0 / 14, mach=SOUND_MACH, dt_frame=1 / 30)
-    c = make_object_cluster(START, 0.2, 0.003, 5, 0)
-    x, v = c.x.copy(), np.zeros_like(c.x)
-    cs, vs = [x.mean(0)], [v.mean(0)]
-    for _ in range(FRAMES - 1):
-        x, v = frame_step(x, v, c.m, c.kind, p)
-        cs.append(x.mean(0))
-        vs.append(v.mean(0))
-    return np.array(cs), np.array(vs)
+    return free_fall_path(FRAMES, START)
 
 
 def _problem(tmp_path, centres, velocities, extra=""):

@@ -297,24 +297,19 @@ def test_explicit_mode_is_the_default_for_objects_without_a_key(tmp_path):
 def test_quasi_steady_plate_loads_match_a_numpy_reference():
     """The fused per-triangle kernel against the same loads written with NumPy arrays."""
     from featherfall.models import elliptic_leaf
-    from featherfall.rotation.dynamics import _plate_loads
+    from featherfall.rotation.dynamics import _plate_loads, plate_loads_reference
 
     mesh = elliptic_leaf(0.12)
     tri = mesh.vertices[mesh.faces]
-    cen, nrm, area = tri.mean(axis=1), mesh.face_normals(), mesh.triangle_areas()
+    cen, nrm = np.ascontiguousarray(tri.mean(axis=1)), np.ascontiguousarray(mesh.face_normals())
+    area = np.ascontiguousarray(mesh.triangle_areas())
     rng = np.random.default_rng(3)
     for _ in range(5):
         q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
         R = q * np.sign(np.linalg.det(q))
         v, om = rng.normal(size=3), 5 * rng.normal(size=3)
-        r, n = cen @ R.T, nrm @ R.T
-        w = v + np.cross(om, r)
-        wn = np.einsum("ij,ij->i", w, n)
-        k = -0.5 * 1.2 * area * np.linalg.norm(w, axis=1)
-        fn = (k * 1.2 * wn)[:, None] * n
-        ft = (k * 0.1)[:, None] * (w - wn[:, None] * n)
-        force, torque, fnorm = _plate_loads(np.ascontiguousarray(cen), np.ascontiguousarray(nrm),
-                                            np.ascontiguousarray(area), R, v, om, 1.2, 1.2, 0.1)
-        np.testing.assert_allclose(force, (fn + ft).sum(axis=0), rtol=1e-10, atol=1e-15)
-        np.testing.assert_allclose(torque, np.cross(r, fn + ft).sum(axis=0), rtol=1e-10, atol=1e-15)
-        np.testing.assert_allclose(fnorm, fn.sum(axis=0), rtol=1e-10, atol=1e-15)
+        got = _plate_loads(cen, nrm, area, R, v, om, 1.2, 1.2, 0.1)
+        want = plate_loads_reference(cen, nrm, area, R, v, om, 1.2, 1.2, 0.1)
+        assert np.any(np.abs(want[0]) > 1e-6)  # a load worth comparing
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-15)

@@ -7,25 +7,16 @@ import pytest
 from featherfall.planning import plan_scene, write_plan
 from featherfall.planning.plan import Plan
 from featherfall.scene import parse_scene
-from featherfall.sph import SPHParams, frame_step, make_object_cluster
-from featherfall.spacetime.problem import SOUND_MACH, OptimisationProblem
+from featherfall.spacetime.problem import OptimisationProblem
 from featherfall.spacetime.solver import OptimiseOptions, optimise
 
-from conftest import constraint, feather_scene
+from conftest import constraint, feather_scene, free_fall_path
 
 FRAMES = 20
 
 
 def free_fall_scene_and_plan(tmp_path):
-    p = SPHParams.for_spacing(4.0 / 14, mach=SOUND_MACH, dt_frame=1 / 30)  # the problem's own predictor
-    c = make_object_cluster((2.0, 3.5, 2.0), 0.2, 0.003, 5, 0)
-    x, v = c.x.copy(), np.zeros_like(c.x)
-    centres, vels = [x.mean(0)], [v.mean(0)]
-    for _ in range(FRAMES - 1):
-        x, v = frame_step(x, v, c.m, c.kind, p)
-        centres.append(x.mean(0))
-        vels.append(v.mean(0))
-    centres, vels = np.array(centres), np.array(vels)
+    centres, vels = free_fall_path(FRAMES, (2.0, 3.5, 2.0))
     end = centres[-1]
     scene = parse_scene(feather_scene("fall", FRAMES, {"a": (2.0, 3.5, 2.0)}, constraint("a", FRAMES - 1, position=end)))
     q = np.zeros((FRAMES, 1, 4))

@@ -150,6 +150,18 @@ def _plate_loads(centroids, normals, areas, R, v, omega, rho, c_n, c_t):
     return force, torque, fnorm
 
 
+def plate_loads_reference(centroids, normals, areas, R, v, omega, rho, c_n, c_t):
+    """The loads of :func:`_plate_loads` written with NumPy arrays: the slow reference the tests
+    check the kernel against and the benchmark times it against."""
+    r, n = centroids @ R.T, normals @ R.T
+    w = v + np.cross(omega, r)
+    wn = np.einsum("ij,ij->i", w, n)
+    k = -0.5 * rho * areas * np.sqrt(np.einsum("ij,ij->i", w, w))
+    fn = (k * c_n * wn)[:, None] * n
+    f = fn + (k * c_t)[:, None] * (w - wn[:, None] * n)
+    return f.sum(axis=0), np.cross(r, f).sum(axis=0), fn.sum(axis=0)
+
+
 class AirLoads:
     """Air loads on one mesh (body frame: vertices about the centre of mass) under ``params``."""
 

@@ -83,7 +83,6 @@ class ObjectStepResult:
     model_before: float  # Σ over objects of the model's cost at the current iterate
     model_after: float
     max_move: float  # largest change of any centre, m
-    evaluations: int  # residual evaluations of all the least-squares solves
 
 
 def _ball_boxes(cs: ConstraintSet, o: int, F: int) -> tuple[np.ndarray, ...]:
@@ -134,7 +133,6 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
     Xn, Vn = X.copy(), V.copy()
     before = after = 0.0
     moved = 0.0
-    nfev = 0
     start = 0
     for o, idx in enumerate(problem.members):
         P = len(idx)
@@ -203,7 +201,6 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
         lb, ub = np.minimum(lb, z0 - tiny), np.maximum(ub, z0 + tiny)
         sol = least_squares(residual, z0, jac_sparsity=S, bounds=(lb, ub), method="trf",
                             max_nfev=max(1, int(iterations)), x_scale="jac", tr_solver="lsmr")
-        nfev += int(sol.nfev)
         before += float(r0 @ r0)
         after += float(sol.fun @ sol.fun)
         cc, uu = unpack(sol.x)
@@ -211,7 +208,7 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
         Xn[:, idx] += (cc - c)[:, None, :]
         Vn[:, idx] += (uu - u)[:, None, :]
     Xn, Vn = project.project(Xn, Vn)
-    return ObjectStepResult(Xn, Vn, before, after, moved, nfev)
+    return ObjectStepResult(Xn, Vn, before, after, moved)
 
 
 def _sparsity(F: int, ci: np.ndarray, ui: np.ndarray, T: sp.csr_matrix) -> sp.csr_matrix:

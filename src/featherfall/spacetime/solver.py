@@ -147,6 +147,7 @@ class Objective:
         self.p, self.o = problem, opts
         ext = (lambda j: external[j]) if external is not None else None
         self.external = external
+        self.kept: dict = {}  # object predictions of the last full evaluation (the object stage's base)
         self.object_rows = np.concatenate(problem.members) if problem.members else np.zeros(0, np.int64)
         self.predictor = SPHPredictor(problem.m, problem.kind, problem.params, external=ext,
                                       cache_frames=cache_frames)
