@@ -43,6 +43,8 @@ def main() -> None:
     args = ap.parse_args()
     scene = load_scene(ROOT / "scenes" / "letters25.toml")
     out = args.out or Path(tempfile.mkdtemp(prefix="ff-paper-"))
+    # the benchmark times the whole optimisation: never resume a checkpoint an earlier run left here
+    (out / "optimize.checkpoint.npz").unlink(missing_ok=True)
     t0 = time.perf_counter()
     npz, _ = write_plan(plan_scene(scene, workers=2), out)
     t_plan = time.perf_counter() - t0

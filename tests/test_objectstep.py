@@ -129,3 +129,39 @@ def test_the_object_stage_in_the_solver_is_monotone_and_keeps_constraints(tmp_pa
     assert res.accepted_object_steps >= 1
     assert all(b <= a for a, b in zip(res.cost, res.cost[1:]))
     assert max(v["excess"] for v in prob.constraints.violations(res.X, res.V)) <= 1e-9
+
+
+def test_spatial_targets_give_the_exact_change_of_e_c_spatial_part(tmp_path):
+    """With every other velocity held, E_c's spatial part of a frame as a function of one
+    cluster's velocity u is Q |u − ū|² plus a constant: differences between any two u agree with
+    the spatial part computed row by row from the frame's averaging operator."""
+    from featherfall.spacetime.objectstep import spatial_targets
+
+    scene = parse_scene(SMALL)
+    npz, _ = write_plan(plan_scene(scene), tmp_path)
+    prob = OptimisationProblem.from_plan(scene, npz, gas_spacing=1.0, particles_per_object=3)
+    rng = np.random.default_rng(5)
+    X = prob.X0 + 0.05 * rng.normal(size=prob.X0.shape)  # objects close to the gas and to each other
+    V = rng.normal(size=prob.V0.shape)
+    for o, idx in enumerate(prob.members):
+        X[:, idx] = X[:, idx].mean(axis=1, keepdims=True) + prob.offsets[o][None]  # rigid clusters
+        V[:, idx] = V[:, idx].mean(axis=1, keepdims=True)
+    obj = Objective(prob, OptimiseOptions(), None)
+    obj.refresh_neighbours(X)
+    Q, U = spatial_targets(obj.smooth.spatial, V, prob.members)
+
+    def spatial_part(Vj, j):
+        A = obj.smooth.spatial[j]
+        has = (A.getnnz(axis=1) > 0)[:, None]
+        r = np.where(has, Vj - A @ Vj, 0.0)
+        return float(np.sum(r * r))
+
+    for j in (0, 7, 23):
+        for o, idx in enumerate(prob.members):
+            assert Q[o, j] > 0
+            u1, u2 = rng.normal(size=3), rng.normal(size=3)
+            V1, V2 = V[j].copy(), V[j].copy()
+            V1[idx], V2[idx] = u1, u2
+            exact = spatial_part(V1, j) - spatial_part(V2, j)
+            model = Q[o, j] * (np.sum((u1 - U[o, j]) ** 2) - np.sum((u2 - U[o, j]) ** 2))
+            np.testing.assert_allclose(model, exact, rtol=1e-9, atol=1e-12)

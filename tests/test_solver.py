@@ -8,7 +8,7 @@ from featherfall.planning import plan_scene, write_plan
 from featherfall.planning.plan import Plan
 from featherfall.scene import parse_scene
 from featherfall.spacetime.problem import OptimisationProblem
-from featherfall.spacetime.solver import OptimiseOptions, optimise
+from featherfall.spacetime.solver import wind_lattice_nodes, OptimiseOptions, optimise
 
 from conftest import constraint, feather_scene, free_fall_path
 
@@ -58,6 +58,9 @@ def test_constraints_hold_and_cost_falls_on_a_small_multi_object_scene(tmp_path,
     assert per_pass >= 1
     assert np.all(np.diff(res.cost[1: 1 + min(per_pass, opts.iterations)]) <= 1e-12)
     assert set(res.terms[0]) == {"E_x", "E_v", "E_c"}
+    if res.wind is not None:  # the default wind lattice is spaced like the gas (here 1 m in a 4 m box)
+        n = wind_lattice_nodes(prob)
+        assert n == 5 and res.wind.values.shape[1:4] == (n, n, n)
 
 
 @pytest.mark.parametrize("failure", ["nan", "blowup"])

@@ -43,3 +43,18 @@ def test_a_plan_of_another_scene_is_refused(two_objects):
     other = parse_scene(text.replace("frames = 300", "frames = 400"))  # same objects, another length
     with pytest.raises(PlanFileError, match="frames"):
         OptimisationProblem.from_plan(other, npz)
+
+
+def test_the_default_wind_lattice_is_spaced_like_the_gas(two_objects):
+    """wind_lattice_nodes: one node per gas spacing along the box (9 for 0.5 m, 15 for 4/14 m in
+    a 4 m box), so every gas particle of the starting lattice sits at the centre of a wind cell."""
+    from featherfall.spacetime.solver import wind_lattice_nodes
+
+    scene, npz, _ = two_objects
+    for spacing, nodes in ((0.5, 9), (4.0 / 14, 15)):
+        prob = OptimisationProblem.from_plan(scene, npz, gas_spacing=spacing)
+        assert prob.gas_spacing == spacing
+        assert wind_lattice_nodes(prob) == nodes
+        cell = 4.0 / (nodes - 1)
+        frac = (prob.X0[0, prob.kind == 0] / cell) % 1.0
+        np.testing.assert_allclose(frac, 0.5, atol=1e-9)

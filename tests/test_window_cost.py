@@ -109,7 +109,7 @@ def test_a_field_linear_in_space_and_time_is_recovered_exactly_by_the_wind_latti
     forces = np.zeros_like(X)
     for j in range(1, F):
         forces[j] = truth(X[j - 1], (j - 1) * dt)
-    w = fit_wind(X, forces, dt, domain, nodes=5, frames_per_node=5, smoothness=1e-2)
+    w = fit_wind(X, forces, dt, domain, nodes=5, frames_per_node=5, smoothness=1e-2, rtol=1e-12)
     q = rng.uniform(0, 4, size=(50, 3))
     for t in (0.0, 0.31, 0.6):
         np.testing.assert_allclose(w.evaluate(q, t), truth(q, t), atol=1e-6)
@@ -123,3 +123,42 @@ def test_wind_lattice_interpolates_its_nodes():
     mid = g.evaluate(np.array([[0.5, 0.0, 0.0]]), 0.5)[0]
     np.testing.assert_allclose(mid, 0.25 * (g.values[0, 0, 0, 0] + g.values[0, 1, 0, 0]
                                             + g.values[1, 0, 0, 0] + g.values[1, 1, 0, 0]))
+
+
+def test_wind_normal_matrix_matches_the_design_matrix_and_the_solve_matches_a_direct_one():
+    """The banded accumulation of the wind fit's normal matrix (corner-pair codes, CSR built slot
+    by slot) equals WᵀW of the explicit design matrix, on a lattice with 2, 3 and 4 nodes along its
+    axes; the block conjugate gradients agree with a direct sparse solve."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    from featherfall.spacetime import windfit
+
+    rng = np.random.default_rng(11)
+    for nodes, nt in ((2, 2), (3, 4), (4, 3)):
+        grid = WindGrid(np.zeros(3), np.full(3, 2.0), np.linspace(0.0, 1.0, nt), np.zeros((nt, nodes, nodes, nodes, 3)))
+        shape = grid.shape
+        ncoef = int(np.prod(shape))
+        band = np.zeros((ncoef, 81))
+        rhs = np.zeros((ncoef, 3))
+        rows, cols, vals, f_all = [], [], [], []
+        for k, t in enumerate(rng.uniform(0.0, 1.0, size=6)):
+            pts = rng.uniform(-0.2, 2.2, size=(40, 3))  # some outside the lattice (clamped)
+            idx, w = grid.weights(pts, t)
+            f = rng.normal(size=(40, 3))
+            windfit._accumulate(np.ascontiguousarray(idx), np.ascontiguousarray(w), f, windfit._corner_codes(),
+                                band, rhs)
+            rows.append(np.repeat(np.arange(40) + 40 * k, 16))
+            cols.append(idx.ravel())
+            vals.append(w.ravel())
+            f_all.append(f)
+        W = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(240, ncoef))
+        f_all = np.concatenate(f_all)
+        kept = band.copy()
+        np.testing.assert_allclose(windfit._band_matrix(band, shape).toarray(), (W.T @ W).toarray(), atol=1e-12)
+        np.testing.assert_array_equal(band, kept)  # the band is read, not consumed
+        np.testing.assert_allclose(rhs, W.T @ f_all, atol=1e-12)
+        pen = 1e-2 * sp.identity(ncoef, format="csr")
+        x = windfit._block_cg([windfit._band_matrix(band, shape), pen], rhs, rtol=1e-12, maxiter=5000)
+        direct = np.stack([spsolve((W.T @ W + pen).tocsc(), rhs[:, c]) for c in range(3)], axis=1)
+        assert np.abs(x - direct).max() <= 1e-8 * np.abs(direct).max(), (nodes, nt, np.abs(x - direct).max())

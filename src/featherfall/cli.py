@@ -217,7 +217,7 @@ def optimize_cmd(
     out: Path = typer.Option(..., "--out", help="Output folder: optimized.npz, report.json (optimization)."),
     method: str = typer.Option("lbfgs", help="lbfgs | pgd"),
     outer: int = typer.Option(3, help="Alternations of vortex fitting and state optimisation."),
-    iterations: int = typer.Option(1, help="Steps per window and alternation."),
+    iterations: int = typer.Option(0, help="Steps per window and alternation (0: no window sweeps)."),
     window: int = typer.Option(30, help="Optimise disjoint windows of this many frames in turn (0: all at once)."),
     gas_spacing: float = typer.Option(4.0 / 14, help="Gas particle spacing, m (4/14 m: 2744 in a 4 m cube)."),
     particles_per_object: int = typer.Option(5, help="Particles in each object's rigid cluster."),
@@ -249,7 +249,8 @@ def optimize_cmd(
     try:
         with _RichProgress() as prog:
             windows = -(-sc.frames // window) if window else 1
-            prog.start(outer * (windows * (iterations + 1) + 1), "optimisation steps")
+            # at most, per pass: the pass start, a force field, the object candidates, the window steps
+            prog.start(outer * (2 + object_rounds + windows * iterations), "optimisation steps")
 
             def show(info):
                 prog.advance(1)
@@ -409,7 +410,7 @@ def run_cmd(
     db: Optional[Path] = typer.Option(None, "--db", help="Motion database (default: the shipped one of the style)."),
     workers: int = typer.Option(1, help="Objects planned in parallel by this many processes."),
     outer: int = typer.Option(3, help="Optimisation: alternations of force fitting and state optimisation."),
-    iterations: int = typer.Option(1, help="Optimisation: steps per window and pass."),
+    iterations: int = typer.Option(0, help="Optimisation: steps per window and pass (0: no window sweeps)."),
     window: int = typer.Option(30, help="Optimisation: frames per window (0: all at once)."),
     gas_spacing: float = typer.Option(4.0 / 14, help="Optimisation: gas particle spacing, m."),
     particles_per_object: int = typer.Option(5, help="Optimisation: particles per object."),

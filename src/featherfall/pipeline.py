@@ -49,7 +49,7 @@ class RunOptions:
     time_limit: float = 5.0
     method: str = "lbfgs"
     outer: int = 3
-    iterations: int = 1
+    iterations: int = 0
     window: int = 30
     gas_spacing: float = 4.0 / 14
     particles_per_object: int = 5

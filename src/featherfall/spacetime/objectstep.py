@@ -25,12 +25,20 @@ SPH predictions at the current iterate plus the change of the model,
 so the model is exact at the current iterate and only its derivative is approximate.  The
 least-squares problem per object, over the free centres and velocities of every frame (frames
 with an exact position or velocity constraint keep theirs), is the object's share of E:
-c1 E_x + c2 E_v over its particles and E_c's temporal part (c3 c32; the spatial part needs the
-neighbours and is left to the exact evaluation), within a trust region (a box of ``trust_x``
+c1 E_x + c2 E_v over its particles and E_c (c3 c32 the temporal part; c3 c31 the spatial part with
+every other velocity held, below), within a trust region (a box of ``trust_x``
 metres and ``trust_v`` m/s about the current iterate, because the air is frozen at the
 current positions, intersected with the boxes inscribed in the balls of radius > 0 — the planned
 path's and the user's — so the step keeps to them without being cut by the projection).  scipy's ``least_squares`` (trust-region reflective, the Jacobian by finite
 differences over its band, grouped so ~8 frames' columns share one evaluation) solves it.
+
+E_c's spatial part, for a rigid cluster moving with velocity u in frame j and everything else
+held: each row r = v − A v of the frame's averaging operator A that reads the cluster is affine in
+u — the cluster's own rows (1 − a) u − b, a the weight of the cluster's own particles in the
+row, b the average of the others; a neighbour's row α − β u — so their sum of squares is
+Q |u − ū|² plus a constant, one residual row sqrt(c3 c31 Q) (u − ū) per frame (``spatial_targets``,
+checked against E_c itself in the tests).  Q and ū are computed once per stage from the
+velocities at its start.
 
 The candidate (every object's new path, other constraints projected) is a step of the
 optimisation only if the exact E (SPH predictor, all terms) decreases; the solver checks that.
@@ -76,6 +84,48 @@ def air_velocities(X: np.ndarray, V: np.ndarray, kind: np.ndarray, rows: np.ndar
     return W, ok
 
 
+def spatial_targets(spatial, V: np.ndarray, members: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """E_c's spatial part as seen by each rigid cluster (module docstring): for object o and frame
+    j, the weight Q[o, j] and target ū[o, j] (m/s) with Σ_rows |v − A v|² = Q |u − ū|² + const over
+    the rows that read the cluster, u its velocity.  ``spatial[j]``: frame j's averaging operator
+    (csr, rows without neighbours empty); members: each object's particle indices (contiguous)."""
+    F = len(V)
+    Q = np.zeros((len(members), F))
+    U = np.zeros((len(members), F, 3))
+    for j in range(F):
+        A = spatial[j]
+        has = np.diff(A.indptr) > 0
+        Vj = V[j]
+        Av = A @ Vj
+        C = A.tocsc()
+        for o, R in enumerate(members):
+            lo, hi = int(R[0]), int(R[-1]) + 1
+            a, b = C.indptr[lo], C.indptr[hi]
+            rows, vals = C.indices[a:b], C.data[a:b]
+            cols = np.repeat(np.arange(lo, hi), np.diff(C.indptr[lo:hi + 1]))
+            touched, inv = np.unique(rows, return_inverse=True)
+            s_w = np.bincount(inv, weights=vals, minlength=touched.size)
+            own = np.stack([np.bincount(inv, weights=vals * Vj[cols, d], minlength=touched.size)
+                            for d in range(3)], axis=1)
+            rest = Av[touched] - own  # each touched row's average over the others
+            mine = (touched >= lo) & (touched < hi)
+            # the cluster's rows (those with own neighbours; below, those without)
+            coef_own = 1.0 - s_w[mine]
+            q = float(np.sum(coef_own ** 2))
+            lin = (coef_own[:, None] * rest[mine]).sum(axis=0)
+            alone = np.setdiff1d(np.arange(lo, hi)[has[lo:hi]], touched)
+            q += float(alone.size)
+            lin += Av[alone].sum(axis=0)
+            # the neighbours' rows: r = (v_g − rest_g) − β u
+            beta = s_w[~mine]
+            alpha = Vj[touched[~mine]] - rest[~mine]
+            q += float(np.sum(beta ** 2))
+            lin += (beta[:, None] * alpha).sum(axis=0)
+            Q[o, j] = q
+            U[o, j] = lin / q if q > 0 else 0.0
+    return Q, U
+
+
 @dataclass
 class ObjectStepResult:
     X: np.ndarray
@@ -110,14 +160,17 @@ def _fixed_frames(cs: ConstraintSet, o: int, F: int) -> tuple[np.ndarray, np.nda
 def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tuple[np.ndarray, np.ndarray]],
                 external: list[np.ndarray] | None, weights: dict[str, float], c32: float, w: int,
                 hard: ConstraintSet, project: ConstraintSet, *, trust_x: float = 0.05, trust_v: float = 0.3,
-                iterations: int = 3) -> ObjectStepResult:
+                iterations: int = 3, spatial: tuple[np.ndarray, np.ndarray] | None = None,
+                c31: float = 0.0) -> ObjectStepResult:
     """One Gauss–Newton candidate for every object's path (module docstring).
 
     predicted[j] = (x̃ʲ, ṽʲ) of the object particles (rows ``np.concatenate(problem.members)``)
     from the SPH predictor at the current X, V (frames j = 1 … F−1); external: the field per
     frame (as the predictor takes it) or None; weights: E's weights; c32, w: E_c's temporal
     share and half-window; hard: the constraints whose radius-0 members fix frames; project:
-    the constraints the candidate is projected onto (hard ones and the planned path's balls)."""
+    the constraints the candidate is projected onto (hard ones and the planned path's balls);
+    spatial: ``spatial_targets`` of the current velocities (None: no spatial part), with E_c's
+    spatial share c31."""
     p = problem.params
     F = len(X)
     dt = p.dt_frame
@@ -172,6 +225,11 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
         if ci.size + ui.size == 0:
             continue
         sx, sv, st = np.sqrt(P * weights["E_x"]), np.sqrt(P * weights["E_v"]), np.sqrt(P * weights["E_c"] * c32)
+        if spatial is not None:
+            ss = np.sqrt(weights["E_c"] * c31 * spatial[0][o])[:, None]
+            ubar = spatial[1][o]
+        else:
+            ss, ubar = np.zeros((F, 1)), np.zeros((F, 3))
 
         def unpack(z, ci=ci, ui=ui, c=c, u=u):
             cc, uu = c.copy(), u.copy()
@@ -179,13 +237,14 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
             uu[ui] = z[3 * ci.size:].reshape(-1, 3)
             return cc, uu
 
-        def residual(z, unpack=unpack, model=model, bx=bx, bv=bv, m0x=m0x, m0v=m0v, sx=sx, sv=sv, st=st):
+        def residual(z, unpack=unpack, model=model, bx=bx, bv=bv, m0x=m0x, m0v=m0v, sx=sx, sv=sv, st=st,
+                     ss=ss, ubar=ubar):
             cc, uu = unpack(z)
             mx, mv = model(cc[:-1], uu[:-1])
             rx = bx + mx - m0x - cc[1:]
             rv = bv + mv - m0v - uu[1:]
             rt = np.where(has_t[:, None], uu - T @ uu, 0.0)
-            return np.concatenate([sx * rx.ravel(), sv * rv.ravel(), st * rt.ravel()])
+            return np.concatenate([sx * rx.ravel(), sv * rv.ravel(), st * rt.ravel(), (ss * (uu - ubar)).ravel()])
 
         S = _sparsity(F, ci, ui, T)
         z0 = np.concatenate([c[ci].ravel(), u[ui].ravel()])
@@ -233,8 +292,13 @@ def _sparsity(F: int, ci: np.ndarray, ui: np.ndarray, T: sp.csr_matrix) -> sp.cs
         dep(3 * (F - 1) + 3 * (j - 1), (j - 1, j))
     for j in range(F):
         dep(6 * (F - 1) + 3 * j, [j, *T.indices[T.indptr[j]:T.indptr[j + 1]]])
+    for j in range(F):  # the spatial row of frame j reads its velocity only
+        if col_u[j] >= 0:
+            for a in range(3):
+                rows.append(6 * (F - 1) + 3 * F + 3 * j + a)
+                cols.append(col_u[j] + a)
     n = 3 * (ci.size + ui.size)
-    return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(6 * (F - 1) + 3 * F, n))
+    return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(6 * (F - 1) + 6 * F, n))
 
 
-__all__ = ["ObjectStepResult", "air_velocities", "object_step"]
+__all__ = ["ObjectStepResult", "air_velocities", "object_step", "spatial_targets"]

@@ -65,6 +65,7 @@ class OptimisationProblem:
     annotations: np.ndarray
     names: list[str]
     constraints: ConstraintSet
+    gas_spacing: float = 4.0 / 14  # the gas lattice's spacing, m (the SPH parameters' when there is no gas)
 
     @property
     def n_gas(self) -> int:
@@ -113,4 +114,5 @@ class OptimisationProblem:
             V0[:, idx] = plan["velocities"][:, o, None, :]
         cs = ConstraintSet.from_scene(scene, members, parts.m)
         return cls(scene, params, X0, V0, parts.m, parts.kind, members, offsets, P.copy(),
-                   plan["velocities"].copy(), plan["annotations"].copy(), [str(s) for s in plan["names"]], cs)
+                   plan["velocities"].copy(), plan["annotations"].copy(), [str(s) for s in plan["names"]], cs,
+                   gas_spacing=float(spacing))

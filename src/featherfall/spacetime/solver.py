@@ -60,13 +60,13 @@ class OptimiseOptions:
     w: int = 3  # E_c temporal half-window, frames
     method: str = "lbfgs"
     outer: int = 3
-    iterations: int = 1
+    iterations: int = 0  # window steps per pass (0: no window sweeps; docs/design.md)
     window: int | None = 30
     memory: int = 8
     min_vortex_frames: int = 10
     max_vortex_residual: float = 0.9  # keep a fitted vortex only if its RMS misfit is below this share
     wind: bool = True  # fit the nonparametric wind field (§5) with the vortices
-    wind_nodes: int = 9  # lattice nodes per axis (0.5 m apart in a 4 m box)
+    wind_nodes: int | None = None  # lattice nodes per axis; None: spaced like the gas (wind_lattice_nodes)
     wind_frames_per_node: int = 5
     wind_smoothness: float = 1e-3
     max_backtracks: int = 20
@@ -80,10 +80,14 @@ class OptimiseOptions:
     object_iterations: int = 3  # least-squares evaluations of each candidate's solve
     object_trust: float = 0.05  # trust region of one candidate: metres on centres ...
     object_trust_velocity: float = 0.3  # ... and m/s on velocities
+    object_min_gain: float = 0.01  # no further candidate this pass once one lowers E by less than this share
 
     def __post_init__(self) -> None:
         if self.method not in ("pgd", "lbfgs"):
             raise ValueError(f"method {self.method!r}: expected 'pgd' or 'lbfgs'")
+        if self.iterations < 0 or self.outer < 0 or self.object_rounds < 0:
+            raise ValueError(f"iterations, outer and object_rounds must be >= 0, got {self.iterations}, "
+                             f"{self.outer}, {self.object_rounds}")
         if self.window is not None and self.window < 1:
             raise ValueError(f"window must be None or >= 1 frame, got {self.window}")
 
@@ -329,6 +333,24 @@ def external_field(vortices: list[SpacetimeVortex], X: np.ndarray, dt: float,
     return out
 
 
+def wind_lattice_nodes(problem: OptimisationProblem) -> int:
+    """Wind lattice nodes per axis by default: as far apart as the gas particles along the domain's
+    longest side (15 in the 4 m box with the 4/14 m gas: nodes 0.286 m apart).  The field acts
+    through the particles, so a finer lattice would resolve nothing the gas can carry; a coarser
+    one spreads the force that holds a leaf over the still air around it (on the letters scene's
+    plan, the first force stage's E with 9, 15 and 17 nodes: 4176, 1503, 1643; BENCHMARKS.md)."""
+    lo, hi = (np.asarray(a, float) for a in problem.scene.domain)
+    return max(2, int(round(float(np.max(hi - lo)) / problem.gas_spacing)) + 1)
+
+
+def _misfit(needed: np.ndarray, field: list[np.ndarray] | None) -> float:
+    """Σ over frames j ≥ 1 and particles of |needed − field|² (m²/s⁴): what the field leaves of the
+    forces the motion needs, the first-order E_v after it (times Δt²)."""
+    if field is None:
+        return float(np.sum(needed[1:] ** 2))
+    return float(sum(np.sum((needed[j] - field[j]) ** 2) for j in range(1, len(needed))))
+
+
 def _lbfgs_direction(g: np.ndarray, hist: list) -> np.ndarray:
     """The two-loop recursion: −H g from the stored (s, y) pairs."""
     q = g.copy()
@@ -507,8 +529,10 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         """Gauss–Newton candidates on the objects' paths (objectstep), each kept only if the exact
         E falls; X, V are updated in place."""
         nonlocal totals, base
-        from .objectstep import object_step
+        from .objectstep import object_step, spatial_targets
 
+        # E_c's spatial part as each cluster sees it, from the velocities at the stage's start
+        spatial = spatial_targets(obj.smooth.spatial, V, problem.members) if opts.c31 > 0 else None
         for _ in range(opts.object_rounds):
             if stop():
                 return
@@ -520,15 +544,18 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                 totals = _Totals(obj, p0)
             cand = object_step(problem, X, V, base, obj.external, obj.w, opts.c32, opts.w, hard, cs,
                                trust_x=opts.object_trust, trust_v=opts.object_trust_velocity,
-                               iterations=opts.object_iterations)
+                               iterations=opts.object_iterations, spatial=spatial, c31=opts.c31)
             keep: dict = {}
             e, _, _, parts = obj.window(cand.X, cand.V, 0, F - 1).evaluate(cand.X, cand.V, grad=False, keep=keep)
             if not (np.isfinite(e) and e < totals.value):
                 return
+            gain = totals.value - e
             X[:], V[:] = cand.X, cand.V
             totals, base = _Totals(obj, parts), keep
             counters["objects"] += 1
             record(totals.value, totals.parts, X, V)
+            if gain < opts.object_min_gain * totals.value:
+                return  # the trust region or the path's balls hold the objects: the next would gain less
 
     try:
         for k in range(start_outer, opts.outer):
@@ -551,7 +578,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             candidates = []  # (vortices, wind): the vortices with the wind fitted to the rest
             if opts.wind:   # of the needed force, and the wind alone fitted to all of it
                 vf = external_field(fitted, X, dt)
-                fit = dict(nodes=opts.wind_nodes, frames_per_node=opts.wind_frames_per_node,
+                fit = dict(nodes=opts.wind_nodes or wind_lattice_nodes(problem), frames_per_node=opts.wind_frames_per_node,
                            smoothness=opts.wind_smoothness)
                 if vf is not None:
                     candidates.append((fitted, fit_wind(X, needed - np.stack(vf), dt, problem.scene.domain, **fit)))
@@ -559,14 +586,19 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                 candidates.append(([], fit_wind(X, needed, dt, problem.scene.domain, **fit)))
             elif fitted:
                 candidates.append((fitted, None))
+            # the candidate that fits the needed forces best (the least first-order E_v left) is the
+            # one evaluated; it replaces the field only if it lowers the exact E
+            if len(candidates) > 1:
+                misfits = [_misfit(needed, external_field(vs, X, dt, wd)) for vs, wd in candidates]
+                candidates = [candidates[int(np.argmin(misfits))]]
             del needed
             best = None
             obj.predictor.clear()  # one objective's kept forward passes at a time
             for vs, wd in candidates:
                 o_new, t_new = fresh(vs, wd)
-                if t_new is not None and t_new.value < (best[1].value if best else totals.value):
-                    best = (o_new, t_new, vs, wd)
                 o_new.predictor.clear()
+                if t_new is not None and t_new.value < totals.value:
+                    best = (o_new, t_new, vs, wd)
                 del o_new
             if best is not None:
                 obj, totals, vortices, wind = best
@@ -581,7 +613,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             cs = ConstraintSet(balls + hard.balls, hard.members, hard.weights)
             if opts.object_rounds > 0:
                 object_stage(cs)
-            for a, b in windows:
+            for a, b in windows if opts.iterations > 0 else ():
                 if stop():
                     break
                 _window_stage(obj, cs, X, V, a, b, opts, opts.iterations, totals, record, stop, counters)

@@ -18,9 +18,9 @@ particle weighted alike as E_v weighs them, D the second differences.  The norma
 each lattice value only with its 3⁴ = 81 lattice neighbours, so it is accumulated sample by
 sample into a band of 81 diagonals by a Numba loop (written by hand: SciPy would build a
 design matrix of all 16 × frames × particles weights first, ~0.2 GB at paper scale) and the
-symmetric positive definite system is solved by conjugate gradients (``scipy.sparse.linalg.cg``,
-Jacobi preconditioned), one solve per component; a direct factorisation of this 4-D lattice
-fills in far too much.
+symmetric positive definite system is solved by Jacobi-preconditioned conjugate gradients for the
+three components together (``_block_cg``), to a relative residual of 1e-6; a direct
+factorisation of this 4-D lattice fills in far too much.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import LinearOperator, cg
 
 
 @dataclass
@@ -106,10 +105,20 @@ def _second_differences(shape: tuple[int, ...]) -> sp.csr_matrix:
     return sp.vstack(blocks, format="csr") if blocks else sp.csr_matrix((0, n))
 
 
+def _corner_codes() -> np.ndarray:
+    """(16, 16) offset codes of the hat basis's corner pairs: corner ``a = 8 t + 4 x + 2 y + z``
+    (the order of :meth:`WindGrid.weights`), code of (a, b) = Σ_axis (b_axis − a_axis + 1) 3^k.
+    Corners never coincide: ``weights`` clips the lattice coordinates below the last node, so a
+    sample's corners are always the 16 distinct nodes of its cell."""
+    bits = np.array([[(c >> 3) & 1, (c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(16)])
+    diff = bits[None, :, :] - bits[:, None, :] + 1
+    return (diff @ np.array([27, 9, 3, 1])).astype(np.int64)
+
+
 @nb.njit(cache=True)
-def _accumulate(idx, w, f, strides, shape, band, rhs):
-    """band[c, o] += w_a w_b for every sample's corner pair (a, b), o the 3⁴ offset code of
-    b − a (each lattice index offset in −1..1); rhs[c] += w_a f."""
+def _accumulate(idx, w, f, codes, band, rhs):
+    """band[c, o] += w_a w_b for every sample's corner pair (a, b), o = codes[a, b] the 3⁴ offset
+    code of b − a (each lattice index offset in −1..1); rhs[c] += w_a f."""
     ns, nk = idx.shape
     for s in range(ns):
         for a in range(nk):
@@ -120,45 +129,64 @@ def _accumulate(idx, w, f, strides, shape, band, rhs):
             for d in range(3):
                 rhs[ia, d] += wa * f[s, d]
             for b in range(nk):
-                ib = idx[s, b]
-                # offset code: per axis, the difference of the lattice coordinates (-1, 0, 1)
-                code = 0
-                ra = ia
-                rb = ib
-                for ax in range(4):
-                    ca = ra // strides[ax]
-                    cb = rb // strides[ax]
-                    ra -= ca * strides[ax]
-                    rb -= cb * strides[ax]
-                    code = code * 3 + (cb - ca + 1)
-                band[ia, code] += wa * w[s, b]
+                band[ia, codes[a, b]] += wa * w[s, b]
 
 
 def _band_matrix(band: np.ndarray, shape: tuple[int, ...]) -> sp.csr_matrix:
-    """The (ncoef, ncoef) sparse matrix of a band of 81 lattice-offset diagonals."""
+    """The (ncoef, ncoef) sparse matrix of a band of 81 lattice-offset diagonals: entry (c, code)
+    sits in column c + (the flat offset of the code), since a lattice offset is a fixed flat one.
+    Built as CSR directly, 81 slots a row (a slot whose column falls off the lattice holds 0,
+    since no sample has a corner there), then the zeros dropped."""
     ncoef = band.shape[0]
     strides = np.array([int(np.prod(shape[k + 1:])) for k in range(4)])
-    coords = np.stack(np.unravel_index(np.arange(ncoef), shape), axis=1)
-    rows, cols, vals = [], [], []
-    for code in range(81):
-        off = np.array([(code // 27) % 3, (code // 9) % 3, (code // 3) % 3, code % 3]) - 1
-        nz = np.flatnonzero(band[:, code])
-        if nz.size == 0:
-            continue
-        tgt = coords[nz] + off
-        rows.append(nz)
-        cols.append(tgt @ strides)
-        vals.append(band[nz, code])
-    if not rows:
-        return sp.csr_matrix((ncoef, ncoef))
-    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(ncoef, ncoef))
+    codes = np.arange(81)
+    offsets = (np.stack([(codes // 27) % 3, (codes // 9) % 3, (codes // 3) % 3, codes % 3], axis=1) - 1) @ strides
+    cols = np.clip(np.arange(ncoef)[:, None] + offsets[None, :], 0, max(ncoef - 1, 0))
+    m = sp.csr_matrix((np.array(band, dtype=np.float64).ravel(), cols.ravel(), np.arange(0, 81 * ncoef + 1, 81)),
+                      shape=(ncoef, ncoef))
+    m.eliminate_zeros()
+    return m
+
+
+def _block_cg(terms: list, B: np.ndarray, rtol: float, maxiter: int) -> np.ndarray:
+    """Jacobi-preconditioned conjugate gradients for (Σ terms) X = B on the columns of B at once
+    (one recursion per column, one sparse product with all columns per iteration: each matrix is
+    read once for the three components, which SciPy's single right-hand side ``cg`` cannot do;
+    the sum is applied term by term, since adding the band and the penalty matrices costs more
+    than all the products).  Stops when every column's residual is below ``rtol`` times its
+    right-hand side's norm."""
+    dinv = 1.0 / sum(t.diagonal() for t in terms)
+    X = np.zeros_like(B)
+    R = B.copy()
+    Z = dinv[:, None] * R
+    P = Z.copy()
+    rz = np.einsum("ij,ij->j", R, Z)
+    target = rtol * np.linalg.norm(B, axis=0)
+    for _ in range(maxiter):
+        if np.all(np.linalg.norm(R, axis=0) <= target):
+            break
+        Q = terms[0] @ P
+        for t in terms[1:]:
+            Q += t @ P
+        pq = np.einsum("ij,ij->j", P, Q)
+        alpha = np.divide(rz, pq, out=np.zeros_like(rz), where=pq > 0)
+        X += alpha * P
+        R -= alpha * Q
+        Z = dinv[:, None] * R
+        rz_new = np.einsum("ij,ij->j", R, Z)
+        beta = np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0)
+        P = Z + beta * P
+        rz = rz_new
+    return X
 
 
 def fit_wind(X: np.ndarray, forces: np.ndarray, dt: float, domain, *, nodes: int = 5, frames_per_node: int = 10,
-             smoothness: float = 0.1) -> WindGrid:
+             smoothness: float = 0.1, rtol: float = 1e-6) -> WindGrid:
     """Fit the lattice to forces (frames, n, 3) m/s² needed at frames j ≥ 1, sampled at the
     positions of frame j − 1 (the predictor holds the field of frame j − 1 → j).  ``smoothness``:
-    λ relative to the mean diagonal of the data's normal matrix."""
+    λ relative to the mean diagonal of the data's normal matrix.  ``rtol``: the solve's relative
+    residual (1e-6: the letters scene's field then differs from a 1e-10 solve by 2e-4 of its
+    largest value, in 185 iterations instead of 360)."""
     lo, hi = (np.asarray(a, float) for a in domain)
     F = len(X)
     nt = max(2, int(np.ceil((F - 1) / frames_per_node)) + 1)
@@ -166,25 +194,18 @@ def fit_wind(X: np.ndarray, forces: np.ndarray, dt: float, domain, *, nodes: int
     shape = (nt, nodes, nodes, nodes)
     grid = WindGrid(lo, hi, t_nodes, np.zeros(shape + (3,)))
     ncoef = int(np.prod(shape))
-    strides = np.array([int(np.prod(shape[k + 1:])) for k in range(4)], dtype=np.int64)
+    codes = _corner_codes()
     band = np.zeros((ncoef, 81))
     rhs = np.zeros((ncoef, 3))
     for j in range(1, F):
         idx, w = grid.weights(X[j - 1], (j - 1) * dt)
         _accumulate(np.ascontiguousarray(idx), np.ascontiguousarray(w), np.ascontiguousarray(forces[j], dtype=float),
-                    strides, np.array(shape, dtype=np.int64), band, rhs)
+                    codes, band, rhs)
     AtA = _band_matrix(band, shape)
     diag = AtA.diagonal()
     lam = smoothness * (float(diag.mean()) if diag.size and diag.mean() > 0 else 1.0)
     D = _second_differences(shape)
-    M = (AtA + lam * (D.T @ D) + 1e-6 * lam * sp.identity(ncoef)).tocsr()
-    dinv = 1.0 / M.diagonal()
-    pre = LinearOperator(M.shape, matvec=lambda r: dinv * r)
-    values = np.zeros((ncoef, 3))
-    for c in range(3):
-        b = rhs[:, c]
-        if not np.any(b):
-            continue
-        values[:, c], _ = cg(M, b, rtol=1e-10, atol=0.0, maxiter=2000, M=pre)
+    penalty = (lam * (D.T @ D) + 1e-6 * lam * sp.identity(ncoef)).tocsr()
+    values = _block_cg([AtA, penalty], rhs, rtol=rtol, maxiter=2000) if np.any(rhs) else np.zeros((ncoef, 3))
     grid.values = values.reshape(shape + (3,))
     return grid
