@@ -2,14 +2,15 @@
 positions and velocities, subject to the hard constraints, alternating with vortex fitting.
 
 Outer passes (§5: "we alternate these two stages a few times"):
-1. vortex stage — estimate the forces the current motion needs beyond SPH and gravity, fit the
+1. force stage — estimate the forces the current motion needs beyond SPH and gravity, fit the
    parametric spacetime vortex to them on every object stretch annotated ``vortex`` (at least
-   ``min_vortex_frames`` frames), and fix the fitted vortices as the external field;
+   ``min_vortex_frames`` frames) and the wind lattice to the rest, and keep that field if it
+   lowers E;
 2. object stage — up to ``object_rounds`` Gauss–Newton candidates on the objects' paths with
    the air held fixed (``objectstep``), each kept only if E falls;
-3. state stage — ``iterations`` steps of a projected method, with the planned path's influence
-   as position balls of growing radius (dropped once large, §5), the hard constraints projected
-   last so they always hold.
+3. window stage (off by default) — ``iterations`` steps of a projected method per window.
+Throughout, the planned path's influence acts as position balls of growing radius (dropped once
+large, §5), and the hard constraints are projected last so they always hold.
 
 Two methods, both monotone (an iterate is accepted only if E decreases, so E never increases):
 ``pgd`` — projected gradient with Barzilai–Borwein steps and backtracking;
@@ -17,7 +18,8 @@ Two methods, both monotone (an iterate is accepted only if E decreases, so E nev
 backtracked along the projected path (scipy's L-BFGS-B takes box bounds only, not the balls
 of the constraints, hence the hand-written two-loop recursion).
 Variable subsets (§5: "only optimize a subset of the variables at a time"): with ``window``
-set, each state stage sweeps disjoint windows of frames in turn, a few steps each.
+set, each window stage sweeps disjoint windows of frames in turn, a few steps each; the object
+stage takes each object's variables in turn.
 """
 
 from __future__ import annotations
