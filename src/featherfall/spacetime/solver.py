@@ -594,28 +594,25 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                 misfits = [_misfit(needed, external_field(vs, X, dt, wd)) for vs, wd in candidates]
                 candidates = [candidates[int(np.argmin(misfits))]]
             del needed
-            best = None
-            obj.predictor.clear()  # one objective's kept forward passes at a time
-            for vs, wd in candidates:
+            if candidates:
+                vs, wd = candidates[0]
+                obj.predictor.clear()  # one objective's kept forward passes at a time
                 o_new, t_new = fresh(vs, wd)
                 o_new.predictor.clear()
                 if t_new is not None and t_new.value < totals.value:
-                    best = (o_new, t_new, vs, wd)
+                    obj, totals, vortices, wind = o_new, t_new, vs, wd
+                    base = obj.kept
+                    counters["fields"] += 1
+                    record(totals.value, totals.parts, X, V)
+                else:
+                    notes.append(f"pass {k + 1}: no refitted force field ({len(fitted)} vortices fitted) lowered "
+                                 f"E; kept the previous")
                 del o_new
-            if best is not None:
-                obj, totals, vortices, wind = best
-                base = obj.kept
-                counters["fields"] += 1
-                record(totals.value, totals.parts, X, V)
-            elif candidates:
-                notes.append(f"pass {k + 1}: no refitted force field ({len(fitted)} vortices fitted) lowered E; "
-                             f"kept the previous")
-            del best
             balls = influence.balls(k, skip=pinned)
             cs = ConstraintSet(balls + hard.balls, hard.members, hard.weights)
             if opts.object_rounds > 0:
                 object_stage(cs)
-            for a, b in windows if opts.iterations > 0 else ():
+            for a, b in windows if opts.iterations > 0 else ():  # window sweeps are off by default
                 if stop():
                     break
                 _window_stage(obj, cs, X, V, a, b, opts, opts.iterations, totals, record, stop, counters)
