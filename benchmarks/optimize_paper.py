@@ -79,7 +79,7 @@ def main() -> None:
         "keyframes": keyframes, "moved_from_plan_max_m": float(moved.max()),
         "moved_from_plan_mean_m": float(moved.mean()), "coherence_before": sec["coherence_before"],
         "coherence_after": sec["coherence_after"], "vortices": len(sec["vortices"]),
-        "wind": sec.get("wind"), "accepted_object_steps": sec.get("accepted_object_steps"), "accepted_rollouts": sec["accepted_rollouts"],
+        "wind": sec.get("wind"), "accepted_object_steps": sec.get("accepted_object_steps"), "converged": sec.get("converged"), "accepted_rollouts": sec["accepted_rollouts"],
         "rejected_steps": sec["rejected_steps"], "notes": sec["notes"], "nproc": os.cpu_count(),
     }), flush=True)
 

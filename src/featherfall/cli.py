@@ -12,6 +12,10 @@ from typing import Optional
 
 import typer
 
+# the optimisation's defaults as the commands show them, kept equal to OptimiseOptions' by a test
+# (the solver module is imported only when a command runs: the CLI starts without NumPy/SciPy)
+_OPT_DEFAULTS = type("OptimiseDefaults", (), {"outer": 20, "tol": 0.01, "object_rounds": 1})
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Controllable motion of leaves and feathers in air (Shi et al. 2005 and beyond).")
 
@@ -216,12 +220,15 @@ def optimize_cmd(
     plan: Path = typer.Option(..., "--plan", help="The plan to start from (DIR/plan.npz)."),
     out: Path = typer.Option(..., "--out", help="Output folder: optimized.npz, report.json (optimization)."),
     method: str = typer.Option("lbfgs", help="lbfgs | pgd"),
-    outer: int = typer.Option(3, help="Alternations of vortex fitting and state optimisation."),
+    outer: int = typer.Option(_OPT_DEFAULTS.outer, help="Alternations of vortex fitting and state optimisation, at most."),
+    tol: float = typer.Option(_OPT_DEFAULTS.tol, help="Converged once a pass without the path's balls lowers E by less "
+                              "than this share."),
     iterations: int = typer.Option(0, help="Steps per window and alternation (0: no window sweeps)."),
     window: int = typer.Option(30, help="Optimise disjoint windows of this many frames in turn (0: all at once)."),
     gas_spacing: float = typer.Option(4.0 / 14, help="Gas particle spacing, m (4/14 m: 2744 in a 4 m cube)."),
     particles_per_object: int = typer.Option(5, help="Particles in each object's rigid cluster."),
-    object_rounds: int = typer.Option(3, help="Gauss-Newton candidates on the objects' paths per alternation (0: off)."),
+    object_rounds: int = typer.Option(_OPT_DEFAULTS.object_rounds,
+                                      help="Gauss-Newton candidates on the objects' paths per alternation (0: off)."),
 ) -> None:
     """Make the planned motion physically coherent: SPH gas and object particles, hard constraints,
     alternating vortex fitting (§5).  Ctrl-C writes the best iterate; a rerun resumes."""
@@ -235,7 +242,7 @@ def optimize_cmd(
         if object_rounds < 0:
             raise ValueError(f"--object-rounds must be >= 0, got {object_rounds}")
         opts = OptimiseOptions(method=method, outer=outer, iterations=iterations, window=window or None,
-                               object_rounds=object_rounds)
+                               object_rounds=object_rounds, tol=tol)
     except (SceneError, ValueError) as exc:
         _fail(str(exc))
     if out.exists() and not out.is_dir():
@@ -409,12 +416,16 @@ def run_cmd(
     until: Optional[str] = typer.Option(None, "--until", help="Stop after this stage."),
     db: Optional[Path] = typer.Option(None, "--db", help="Motion database (default: the shipped one of the style)."),
     workers: int = typer.Option(1, help="Objects planned in parallel by this many processes."),
-    outer: int = typer.Option(3, help="Optimisation: alternations of force fitting and state optimisation."),
+    outer: int = typer.Option(_OPT_DEFAULTS.outer, help="Optimisation: alternations of force fitting and state "
+                              "optimisation, at most."),
+    tol: float = typer.Option(_OPT_DEFAULTS.tol, help="Optimisation: converged once a pass without the path's balls "
+                              "lowers E by less than this share."),
     iterations: int = typer.Option(0, help="Optimisation: steps per window and pass (0: no window sweeps)."),
     window: int = typer.Option(30, help="Optimisation: frames per window (0: all at once)."),
     gas_spacing: float = typer.Option(4.0 / 14, help="Optimisation: gas particle spacing, m."),
     particles_per_object: int = typer.Option(5, help="Optimisation: particles per object."),
-    object_rounds: int = typer.Option(3, help="Optimisation: Gauss-Newton candidates on the objects' paths per pass."),
+    object_rounds: int = typer.Option(_OPT_DEFAULTS.object_rounds,
+                                      help="Optimisation: Gauss-Newton candidates on the objects' paths per pass."),
     mode: str = typer.Option("paper", help="Rotation: paper | quasi-steady, for objects without a rotation key."),
     width: int = typer.Option(640, help="Preview width, pixels."),
     height: int = typer.Option(360, help="Preview height, pixels."),
@@ -430,9 +441,11 @@ def run_cmd(
         _fail(f"--workers: must be >= 1, got {workers}")
     if object_rounds < 0:
         _fail(f"--object-rounds: must be >= 0, got {object_rounds}")
+    if not 0.0 <= tol < 1.0:
+        _fail(f"--tol: must be in [0, 1), got {tol}")
     opts = RunOptions(db=str(db) if db else None, workers=workers, outer=outer, iterations=iterations,
                       window=window, gas_spacing=gas_spacing, particles_per_object=particles_per_object,
-                      object_rounds=object_rounds, rotation_mode=mode, width=width, height=height)
+                      object_rounds=object_rounds, tol=tol, rotation_mode=mode, width=width, height=height)
     try:
         with _RichProgress() as prog:
             def start(name, i, n):

@@ -48,19 +48,20 @@ class RunOptions:
     workers: int = 1
     time_limit: float = 5.0
     method: str = "lbfgs"
-    outer: int = 3
+    outer: int = 20  # the optimisation's defaults (OptimiseOptions'; tests/test_solver_schedule.py)
     iterations: int = 0
     window: int = 30
     gas_spacing: float = 4.0 / 14
     particles_per_object: int = 5
-    object_rounds: int = 3
+    object_rounds: int = 1
+    tol: float = 0.01
     rotation_mode: str = "paper"
     width: int = 640
     height: int = 360
 
     def for_stage(self, stage: str) -> dict:
         keys = {"plan": ("db", "time_limit"), "optimize": ("method", "outer", "iterations", "window", "gas_spacing",
-                                                          "particles_per_object", "object_rounds"),
+                                                          "particles_per_object", "object_rounds", "tol"),
                 "rotate": ("rotation_mode",), "export": (), "render": ("width", "height")}[stage]
         d = asdict(self)
         return {k: d[k] for k in keys}
@@ -145,7 +146,7 @@ def _stage_optimize(scene, out: Path, opts: RunOptions, ui: StageUI) -> str:
     from .spacetime.solver import OptimiseOptions
 
     o = OptimiseOptions(method=opts.method, outer=opts.outer, iterations=opts.iterations, window=opts.window or None,
-                        object_rounds=opts.object_rounds)
+                        object_rounds=opts.object_rounds, tol=opts.tol)
     try:
         sec = run_optimisation(scene, out / "plan.npz", out, o, gas_spacing=opts.gas_spacing,
                                particles_per_object=opts.particles_per_object, progress=ui.progress,

@@ -161,7 +161,7 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
                 external: list[np.ndarray] | None, weights: dict[str, float], c32: float, w: int,
                 hard: ConstraintSet, project: ConstraintSet, *, trust_x: float = 0.05, trust_v: float = 0.3,
                 iterations: int = 3, spatial: tuple[np.ndarray, np.ndarray] | None = None,
-                c31: float = 0.0) -> ObjectStepResult:
+                c31: float = 0.0, external_base: list[np.ndarray] | None | str = "same") -> ObjectStepResult:
     """One Gauss–Newton candidate for every object's path (module docstring).
 
     predicted[j] = (x̃ʲ, ṽʲ) of the object particles (rows ``np.concatenate(problem.members)``)
@@ -170,7 +170,9 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
     share and half-window; hard: the constraints whose radius-0 members fix frames; project:
     the constraints the candidate is projected onto (hard ones and the planned path's balls);
     spatial: ``spatial_targets`` of the current velocities (None: no spatial part), with E_c's
-    spatial share c31."""
+    spatial share c31; external_base: the field ``predicted`` was made under when it is not
+    ``external`` (a refitted field tried with this candidate: the model's change from that field
+    to this one corrects the predictions, so one exact evaluation judges both)."""
     p = problem.params
     F = len(X)
     dt = p.dt_frame
@@ -196,8 +198,8 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
         c = np.einsum("k,fkd->fd", wt, X[:, idx])
         u = np.einsum("k,fkd->fd", wt, V[:, idx])
         Wp, okp = air[:, sel], ok[:, sel].astype(float)[..., None]
-        ext = np.zeros((F - 1, 3)) if external is None else \
-            np.stack([wt @ external[j][idx] for j in range(1, F)])
+        ext = _cluster_field(external, wt, idx, F)
+        ext0 = ext if isinstance(external_base, str) else _cluster_field(external_base, wt, idx, F)
         bx = np.stack([wt @ predicted[j][0][sel] for j in range(1, F)])
         bv = np.stack([wt @ predicted[j][1][sel] for j in range(1, F)])
         lo = hi = None
@@ -205,7 +207,7 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
             off = X[0, idx] - c[0]
             lo, hi = lo_box - off.min(axis=0), hi_box - off.max(axis=0)
 
-        def model(c0, u0):
+        def model(c0, u0, ext=ext):
             cc, uu = c0.copy(), u0.copy()
             for _ in range(p.substeps):
                 slip = Wp - uu[:, None, :]
@@ -218,7 +220,7 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
                     uu = np.where((below & (uu < 0)) | (above & (uu > 0)), 0.0, uu)
             return cc, uu
 
-        m0x, m0v = model(c[:-1], u[:-1])
+        m0x, m0v = model(c[:-1], u[:-1], ext0)
         fix_c, fix_u = _fixed_frames(hard, o, F)
         fix_c[0] = fix_u[0] = True  # frame 0 has no transition into it: the start state stays
         ci, ui = np.flatnonzero(~fix_c), np.flatnonzero(~fix_u)
@@ -268,6 +270,13 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
         Vn[:, idx] += (uu - u)[:, None, :]
     Xn, Vn = project.project(Xn, Vn)
     return ObjectStepResult(Xn, Vn, before, after, moved)
+
+
+def _cluster_field(external: list[np.ndarray] | None, wt: np.ndarray, idx: np.ndarray, F: int) -> np.ndarray:
+    """The field on one cluster's centre per transition j = 1 … F−1 (its particles' mass-weighted mean)."""
+    if external is None:
+        return np.zeros((F - 1, 3))
+    return np.stack([wt @ external[j][idx] for j in range(1, F)])
 
 
 def _sparsity(F: int, ci: np.ndarray, ui: np.ndarray, T: sp.csr_matrix) -> sp.csr_matrix:

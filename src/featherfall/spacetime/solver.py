@@ -2,13 +2,17 @@
 positions and velocities, subject to the hard constraints, alternating with vortex fitting.
 
 Outer passes (§5: "we alternate these two stages a few times"):
-1. force stage — estimate the forces the current motion needs beyond SPH and gravity, fit the
-   parametric spacetime vortex to them on every object stretch annotated ``vortex`` (at least
-   ``min_vortex_frames`` frames) and the wind lattice to the rest, and keep that field if it
-   lowers E;
+1. force stage — estimate the forces the current motion needs beyond SPH and gravity (from the
+   predictions E was last evaluated with), fit the parametric spacetime vortex to them on every
+   object stretch annotated ``vortex`` (at least ``min_vortex_frames`` frames) and the wind
+   lattice to the rest, and keep that field if it lowers E — tried together with the first
+   object candidate, so one exact evaluation judges both;
 2. object stage — up to ``object_rounds`` Gauss–Newton candidates on the objects' paths with
-   the air held fixed (``objectstep``), each kept only if E falls;
+   the air held fixed (``objectstep``, a trust region that follows the candidates), each kept
+   only if E falls;
 3. window stage (off by default) — ``iterations`` steps of a projected method per window.
+The passes end once one without the planned path's balls lowers E by less than ``tol``
+(converged), or after ``outer`` passes.
 Throughout, the planned path's influence acts as position balls of growing radius (dropped once
 large, §5), and the hard constraints are projected last so they always hold.
 
@@ -36,7 +40,7 @@ from .constraints import ConstraintSet
 from .predictor import SPHPredictor
 from .problem import OptimisationProblem
 from .terms import SmoothnessTerm, spatial_mean_from_pairs
-from .vortexfit import estimate_forces, fit_vortex
+from .vortexfit import estimate_forces, fit_vortex, needed_forces
 from .windfit import WindGrid, fit_wind
 
 
@@ -61,7 +65,7 @@ class OptimiseOptions:
     c32: float = 0.5
     w: int = 3  # E_c temporal half-window, frames
     method: str = "lbfgs"
-    outer: int = 3
+    outer: int = 20  # passes at most (the optimisation stops earlier once converged, ``tol``)
     iterations: int = 0  # window steps per pass (0: no window sweeps; docs/design.md)
     window: int | None = 30
     memory: int = 8
@@ -78,11 +82,14 @@ class OptimiseOptions:
     path_drop: float = 0.5  # dropped once larger than this, m
     rollout_impulse: bool = True
     blowup_speed: float = 50.0
-    object_rounds: int = 3  # Gauss-Newton candidates on the objects' paths per pass (objectstep)
+    object_rounds: int = 1  # Gauss-Newton candidates on the objects' paths per pass (objectstep; the
+    # first is tried with the refitted field, the rest after it)
     object_iterations: int = 3  # least-squares evaluations of each candidate's solve
-    object_trust: float = 0.05  # trust region of one candidate: metres on centres ...
-    object_trust_velocity: float = 0.3  # ... and m/s on velocities
+    object_trust: float = 0.05  # first trust region of a candidate: metres on centres ...
+    object_trust_velocity: float = 0.3  # ... and m/s on velocities (scaled with the centres' from then on)
+    object_trust_max: float = 0.8  # the trust region grows up to this (m) while candidates go as modelled
     object_min_gain: float = 0.01  # no further candidate this pass once one lowers E by less than this share
+    tol: float = 0.01  # converged: a pass without the planned path's balls lowers E by less than this share
 
     def __post_init__(self) -> None:
         if self.method not in ("pgd", "lbfgs"):
@@ -90,6 +97,8 @@ class OptimiseOptions:
         if self.iterations < 0 or self.outer < 0 or self.object_rounds < 0:
             raise ValueError(f"iterations, outer and object_rounds must be >= 0, got {self.iterations}, "
                              f"{self.outer}, {self.object_rounds}")
+        if not 0.0 <= self.tol < 1.0:
+            raise ValueError(f"tol must be in [0, 1), got {self.tol}")
         if self.window is not None and self.window < 1:
             raise ValueError(f"window must be None or >= 1 frame, got {self.window}")
 
@@ -118,6 +127,7 @@ class OptimiseResult:
     wind: "WindGrid | None" = None
     accepted_fields: int = 0  # force-field refits that lowered E and were kept
     accepted_object_steps: int = 0  # object-stage candidates that lowered E and were kept
+    converged: bool = False  # a pass with the final constraints lowered E by less than ``tol``
 
 
 class NeighbourOperators:
@@ -154,6 +164,7 @@ class Objective:
         ext = (lambda j: external[j]) if external is not None else None
         self.external = external
         self.kept: dict = {}  # object predictions of the last full evaluation (the object stage's base)
+        self.predicted_v: np.ndarray | None = None  # every particle's ṽ of that evaluation (None: stale)
         self.object_rows = np.concatenate(problem.members) if problem.members else np.zeros(0, np.int64)
         self.predictor = SPHPredictor(problem.m, problem.kind, problem.params, external=ext,
                                       cache_frames=cache_frames)
@@ -204,10 +215,13 @@ class WindowCost:
     def _state(self, Xw, Vw, f):
         return (Xw[f - self.a], Vw[f - self.a]) if self.a <= f <= self.b else (self.X[f], self.V[f])
 
-    def evaluate(self, Xw: np.ndarray, Vw: np.ndarray, grad: bool = True, keep: dict | None = None):
+    def evaluate(self, Xw: np.ndarray, Vw: np.ndarray, grad: bool = True, keep: dict | None = None,
+                 velocities: np.ndarray | None = None):
         """(cost, dcost/dXw, dcost/dVw, {term: local value}); cost inf when SPH blows up.
         ``keep``: a dict that receives, per transition j, the predicted positions and velocities
-        of the object particles (rows ``np.concatenate(members)``), for the object stage."""
+        of the object particles (rows ``np.concatenate(members)``), for the object stage.
+        ``velocities``: an array shaped like V that receives ṽʲ of every particle at each
+        transition j (the force stage's estimate of the needed forces reads it)."""
         obj, a, b = self.obj, self.a, self.b
         pred, c1, c2 = obj.predictor, obj.w["E_x"], obj.w["E_v"]
         gX, gV = np.zeros_like(Xw), np.zeros_like(Vw)
@@ -229,6 +243,8 @@ class WindowCost:
                 return bad
             if keep is not None:
                 keep[j] = (xt[obj.object_rows], vt[obj.object_rows])
+            if velocities is not None:
+                velocities[j] = vt
             rx, rv = xt - x1, vt - v1
             ex += float(np.sum(rx * rx))
             ev += float(np.sum(rv * rv))
@@ -333,6 +349,12 @@ def external_field(vortices: list[SpacetimeVortex], X: np.ndarray, dt: float,
             a = a + wind.evaluate(X[j - 1], t)
         out.append(a)
     return out
+
+
+# the relative residual of the wind solve that screens the vortices' candidate against the wind
+# alone (refined to fit_wind's default if it is chosen): on the letters scene's plan the two
+# candidates' misfits differ by 22 % (1.80e5 and 1.40e5 m²/s⁴), far above what a 1e-3 solve changes
+SCREEN_RTOL = 1e-3
 
 
 def wind_lattice_nodes(problem: OptimisationProblem) -> int:
@@ -491,7 +513,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     state = {"n": 0, "outer": start_outer}
     counters = {"rollouts": 0, "rejected": 0, "fields": 0, "objects": 0}
     notes: list[str] = []
-    interrupted = False
+    interrupted = converged = False
     windows = _windows(F, opts.window)
     cache = max(b - a + 3 for a, b in windows)
 
@@ -519,44 +541,88 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
 
     base: dict = {}  # the object particles' predictions at the current X, V and field ({} if stale)
 
-    def fresh(vs, wd):
+    def objective(vs, wd):
         o = Objective(problem, opts, external_field(vs, X, dt, wd), cache_frames=cache)
         o.refresh_neighbours(X, keep=cache + 4 * opts.w + 2)
+        return o
+
+    def fresh(vs, wd):
+        o = objective(vs, wd)
         keep: dict = {}
-        e, _, _, parts = o.window(X, V, 0, F - 1).evaluate(X, V, grad=False, keep=keep)
-        o.kept = keep
+        pv = np.zeros_like(V)
+        e, _, _, parts = o.window(X, V, 0, F - 1).evaluate(X, V, grad=False, keep=keep, velocities=pv)
+        o.kept, o.predicted_v = keep, pv
         return o, (_Totals(o, parts) if np.isfinite(e) else None)
 
-    def object_stage(cs):
-        """Gauss–Newton candidates on the objects' paths (objectstep), each kept only if the exact
-        E falls; X, V are updated in place."""
+    trust = {"x": opts.object_trust}  # the object stage's trust region on centres, kept across passes
+    ratio_v = opts.object_trust_velocity / opts.object_trust
+
+    def candidate(o, cs, spatial, external_base="same"):
+        """One Gauss–Newton candidate on the objects' paths from ``base`` (the predictions at X, V),
+        evaluated exactly under objective o; the trust region follows it (docs/design.md): twice as
+        large after one that reached its bound and gained at least half of what its model
+        predicted, half as large after one that gained less than a quarter of it or was refused.
+        Returns (E, terms, candidate, object predictions, all velocities), or None if it was refused
+        or its model gains less than ``object_min_gain`` (then it is not evaluated)."""
+        from .objectstep import object_step
+
+        tx = trust["x"]
+        cand = object_step(problem, X, V, base, o.external, o.w, opts.c32, opts.w, hard, cs,
+                           trust_x=tx, trust_v=tx * ratio_v, iterations=opts.object_iterations,
+                           spatial=spatial, c31=opts.c31, external_base=external_base)
+        modelled = cand.model_before - cand.model_after
+        if isinstance(external_base, str) and modelled < opts.object_min_gain * totals.value:
+            return None  # the model sees less than the least worthwhile gain: save the exact evaluation
+        keep: dict = {}
+        pv = np.zeros_like(V)
+        e, _, _, parts = o.window(cand.X, cand.V, 0, F - 1).evaluate(cand.X, cand.V, grad=False, keep=keep,
+                                                                      velocities=pv)
+        if not (np.isfinite(e) and e < totals.value):
+            trust["x"] = max(tx / 2, opts.object_trust / 16)
+            return None
+        rho = (totals.value - e) / modelled if modelled > 0 else 0.0
+        if rho >= 0.5 and cand.max_move >= 0.9 * tx:
+            trust["x"] = min(2 * tx, opts.object_trust_max)
+        elif rho < 0.25:
+            trust["x"] = max(tx / 2, opts.object_trust / 16)
+        return e, parts, cand, keep, pv
+
+    def accept(o, parts, cand, keep, pv):
         nonlocal totals, base
-        from .objectstep import object_step, spatial_targets
+        X[:], V[:] = cand.X, cand.V
+        totals, base = _Totals(o, parts), keep
+        o.predicted_v = pv
+        counters["objects"] += 1
+
+    def spatial_of(o):
+        from .objectstep import spatial_targets
 
         # E_c's spatial part as each cluster sees it, from the velocities at the stage's start
-        spatial = spatial_targets(obj.smooth.spatial, V, problem.members) if opts.c31 > 0 else None
-        for _ in range(opts.object_rounds):
+        return spatial_targets(o.smooth.spatial, V, problem.members) if opts.c31 > 0 else None
+
+    def object_stage(cs, rounds):
+        """Up to ``rounds`` Gauss–Newton candidates on the objects' paths (objectstep), each kept only
+        if the exact E falls (X, V updated in place); a refused candidate ends the stage, since the
+        next force stage changes the model."""
+        nonlocal totals, base
+        spatial = spatial_of(obj)
+        for _ in range(rounds):
             if stop():
                 return
             if not base:
                 base = {}
-                e0, _, _, p0 = obj.window(X, V, 0, F - 1).evaluate(X, V, grad=False, keep=base)
+                pv = np.zeros_like(V)
+                e0, _, _, p0 = obj.window(X, V, 0, F - 1).evaluate(X, V, grad=False, keep=base, velocities=pv)
                 if not np.isfinite(e0):
                     return
-                totals = _Totals(obj, p0)
-            cand = object_step(problem, X, V, base, obj.external, obj.w, opts.c32, opts.w, hard, cs,
-                               trust_x=opts.object_trust, trust_v=opts.object_trust_velocity,
-                               iterations=opts.object_iterations, spatial=spatial, c31=opts.c31)
-            keep: dict = {}
-            e, _, _, parts = obj.window(cand.X, cand.V, 0, F - 1).evaluate(cand.X, cand.V, grad=False, keep=keep)
-            if not (np.isfinite(e) and e < totals.value):
+                totals, obj.predicted_v = _Totals(obj, p0), pv
+            before = totals.value
+            got = candidate(obj, cs, spatial)
+            if got is None:
                 return
-            gain = totals.value - e
-            X[:], V[:] = cand.X, cand.V
-            totals, base = _Totals(obj, parts), keep
-            counters["objects"] += 1
+            accept(obj, *got[1:])
             record(totals.value, totals.parts, X, V)
-            if gain < opts.object_min_gain * totals.value:
+            if before - totals.value < opts.object_min_gain * totals.value:
                 return  # the trust region or the path's balls hold the objects: the next would gain less
 
     try:
@@ -575,50 +641,80 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             # the vortex stretches, then the wind field to the rest of the needed force; they
             # replace the previous field only if they lower E at the current motion, and count
             # as an iteration when they do
-            needed = estimate_forces(X, V, problem.m, problem.kind, problem.params)
+            if obj.predicted_v is not None:  # the needed forces from the predictions E was just evaluated with
+                needed = needed_forces(V, obj.predicted_v, obj.external, dt)
+            else:
+                needed = estimate_forces(X, V, problem.m, problem.kind, problem.params)
             fitted = fit_vortices(problem, X, V, opts, vortices, forces=needed)
             candidates = []  # (vortices, wind): the vortices with the wind fitted to the rest
             if opts.wind:   # of the needed force, and the wind alone fitted to all of it
                 vf = external_field(fitted, X, dt)
                 fit = dict(nodes=opts.wind_nodes or wind_lattice_nodes(problem), frames_per_node=opts.wind_frames_per_node,
                            smoothness=opts.wind_smoothness)
-                if vf is not None:
-                    candidates.append((fitted, fit_wind(X, needed - np.stack(vf), dt, problem.scene.domain, **fit)))
+                if vf is not None:  # screened with a coarse solve, refined below if it is chosen
+                    rest = needed - np.stack(vf)
                     del vf
-                candidates.append(([], fit_wind(X, needed, dt, problem.scene.domain, **fit)))
+                    candidates.append((fitted, fit_wind(X, rest, dt, problem.scene.domain, initial=wind,
+                                                        **fit, rtol=SCREEN_RTOL)))
+                candidates.append(([], fit_wind(X, needed, dt, problem.scene.domain, initial=wind, **fit)))
             elif fitted:
                 candidates.append((fitted, None))
             # the candidate that fits the needed forces best (the least first-order E_v left) is the
             # one evaluated; it replaces the field only if it lowers the exact E
             if len(candidates) > 1:
                 misfits = [_misfit(needed, external_field(vs, X, dt, wd)) for vs, wd in candidates]
-                candidates = [candidates[int(np.argmin(misfits))]]
+                best = int(np.argmin(misfits))
+                if best == 0:
+                    candidates[0] = (fitted, fit_wind(X, rest, dt, problem.scene.domain, initial=candidates[0][1],
+                                                      **fit))
+                candidates = [candidates[best]]
             del needed
-            if candidates:
-                vs, wd = candidates[0]
-                obj.predictor.clear()  # one objective's kept forward passes at a time
-                o_new, t_new = fresh(vs, wd)
-                o_new.predictor.clear()
-                if t_new is not None and t_new.value < totals.value:
-                    obj, totals, vortices, wind = o_new, t_new, vs, wd
-                    base = obj.kept
-                    counters["fields"] += 1
-                    record(totals.value, totals.parts, X, V)
-                else:
-                    notes.append(f"pass {k + 1}: no refitted force field ({len(fitted)} vortices fitted) lowered "
-                                 f"E; kept the previous")
-                del o_new
             balls = influence.balls(k, skip=pinned)
             cs = ConstraintSet(balls + hard.balls, hard.members, hard.weights)
-            if opts.object_rounds > 0:
-                object_stage(cs)
+            rounds = opts.object_rounds
+            if candidates and not stop():
+                vs, wd = candidates[0]
+                obj.predictor.clear()  # one objective's kept forward passes at a time
+                joint = None
+                if rounds > 0 and base:
+                    # the refitted field together with the first object candidate, its predictions
+                    # corrected for the field's change by the object model: one exact evaluation
+                    # for both (docs/design.md); if E does not fall, the field is tried alone
+                    o_new, kept_trust = objective(vs, wd), trust["x"]
+                    joint = candidate(o_new, cs, spatial_of(o_new), external_base=obj.external)
+                    if joint is None:
+                        trust["x"] = kept_trust  # the refusal may be the field's: the trust region stays
+                if joint is not None:
+                    obj, vortices, wind = o_new, vs, wd
+                    accept(obj, *joint[1:])
+                    counters["fields"] += 1
+                    rounds -= 1
+                    record(totals.value, totals.parts, X, V)
+                else:
+                    o_new, t_new = fresh(vs, wd)
+                    o_new.predictor.clear()
+                    if t_new is not None and t_new.value < totals.value:
+                        obj, totals, vortices, wind = o_new, t_new, vs, wd
+                        base = obj.kept
+                        counters["fields"] += 1
+                        record(totals.value, totals.parts, X, V)
+                    else:
+                        notes.append(f"pass {k + 1}: no refitted force field ({len(fitted)} vortices fitted) "
+                                     f"lowered E; kept the previous")
+                del o_new
+            if rounds > 0:
+                object_stage(cs, rounds)
             for a, b in windows if opts.iterations > 0 else ():  # window sweeps are off by default
                 if stop():
                     break
                 _window_stage(obj, cs, X, V, a, b, opts, opts.iterations, totals, record, stop, counters)
-                base = {}
+                base, obj.predicted_v = {}, None
             if stop():
                 interrupted = True
+                break
+            start_e = cost[pass_starts[-1]]
+            if not balls and start_e - totals.value < opts.tol * start_e:
+                converged = True  # the last pass under the final constraints gained less than tol
                 break
     except KeyboardInterrupt:
         interrupted = True
@@ -628,4 +724,4 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     return OptimiseResult(X, V, cost, terms, cerr, vortices, time.perf_counter() - t0, state["n"], interrupted,
                           state["outer"], notes, rejected_steps=counters["rejected"], accepted_rollouts=counters["rollouts"],
                           pass_starts=pass_starts, wind=wind, accepted_fields=counters["fields"],
-                          accepted_object_steps=counters["objects"])
+                          accepted_object_steps=counters["objects"], converged=converged)

@@ -160,3 +160,20 @@ def estimate_forces(X: np.ndarray, V: np.ndarray, m: np.ndarray, kind: np.ndarra
         _, vt = frame_step(X[j - 1], V[j - 1], m, kind, params)
         F[j] = (V[j] - vt) / params.dt_frame
     return F
+
+
+def needed_forces(V: np.ndarray, predicted: np.ndarray, external: list[np.ndarray] | None, dt: float) -> np.ndarray:
+    """The needed accelerations of :func:`estimate_forces` from predictions already made under a
+    field: Fʲ = fʲ + (vʲ − ṽʲ_f) / Δt, ṽʲ_f the SPH prediction of frame j under the field f
+    (``external[j]``, as the predictor took it; None: no field), Δt the frame time.
+
+    To first order in the field, ṽ_f = ṽ_0 + Δt f, so this is Eq. 9's estimate linearised about
+    the current field instead of about no field: the same as :func:`estimate_forces` without a
+    field or with a uniform one, and no SPH pass of its own (the solver takes ṽ from the
+    evaluation of E it has just made)."""
+    F = np.zeros_like(V)
+    F[1:] = (V[1:] - predicted[1:]) / dt
+    if external is not None:
+        for j in range(1, len(V)):
+            F[j] += external[j]
+    return F

@@ -148,16 +148,21 @@ def _band_matrix(band: np.ndarray, shape: tuple[int, ...]) -> sp.csr_matrix:
     return m
 
 
-def _block_cg(terms: list, B: np.ndarray, rtol: float, maxiter: int) -> np.ndarray:
+def _block_cg(terms: list, B: np.ndarray, rtol: float, maxiter: int, x0: np.ndarray | None = None) -> np.ndarray:
     """Jacobi-preconditioned conjugate gradients for (Σ terms) X = B on the columns of B at once
     (one recursion per column, one sparse product with all columns per iteration: each matrix is
     read once for the three components, which SciPy's single right-hand side ``cg`` cannot do;
     the sum is applied term by term, since adding the band and the penalty matrices costs more
     than all the products).  Stops when every column's residual is below ``rtol`` times its
-    right-hand side's norm."""
+    right-hand side's norm.  ``x0``: the starting guess (zeros if None)."""
     dinv = 1.0 / sum(t.diagonal() for t in terms)
-    X = np.zeros_like(B)
-    R = B.copy()
+    if x0 is None:
+        X, R = np.zeros_like(B), B.copy()
+    else:
+        X = np.array(x0, dtype=np.float64).reshape(B.shape)
+        R = B - terms[0] @ X
+        for t in terms[1:]:
+            R -= t @ X
     Z = dinv[:, None] * R
     P = Z.copy()
     rz = np.einsum("ij,ij->j", R, Z)
@@ -181,12 +186,14 @@ def _block_cg(terms: list, B: np.ndarray, rtol: float, maxiter: int) -> np.ndarr
 
 
 def fit_wind(X: np.ndarray, forces: np.ndarray, dt: float, domain, *, nodes: int = 5, frames_per_node: int = 10,
-             smoothness: float = 0.1, rtol: float = 1e-6) -> WindGrid:
+             smoothness: float = 0.1, rtol: float = 1e-6, initial: WindGrid | None = None) -> WindGrid:
     """Fit the lattice to forces (frames, n, 3) m/s² needed at frames j ≥ 1, sampled at the
     positions of frame j − 1 (the predictor holds the field of frame j − 1 → j).  ``smoothness``:
     λ relative to the mean diagonal of the data's normal matrix.  ``rtol``: the solve's relative
     residual (1e-6: the letters scene's field then differs from a 1e-10 solve by 2e-4 of its
-    largest value, in 185 iterations instead of 360)."""
+    largest value, in 185 iterations instead of 360).  ``initial``: a field to start the solve
+    from (the previous pass's, when its lattice is the same), so a refit after a small change of
+    the motion takes fewer iterations."""
     lo, hi = (np.asarray(a, float) for a in domain)
     F = len(X)
     nt = max(2, int(np.ceil((F - 1) / frames_per_node)) + 1)
@@ -206,6 +213,11 @@ def fit_wind(X: np.ndarray, forces: np.ndarray, dt: float, domain, *, nodes: int
     lam = smoothness * (float(diag.mean()) if diag.size and diag.mean() > 0 else 1.0)
     D = _second_differences(shape)
     penalty = (lam * (D.T @ D) + 1e-6 * lam * sp.identity(ncoef)).tocsr()
-    values = _block_cg([AtA, penalty], rhs, rtol=rtol, maxiter=2000) if np.any(rhs) else np.zeros((ncoef, 3))
+    x0 = None
+    if initial is not None and initial.values.shape == shape + (3,) and np.allclose(initial.t_nodes, t_nodes) \
+            and np.allclose(initial.lower, lo) and np.allclose(initial.upper, hi):
+        x0 = initial.values.reshape(ncoef, 3)
+    values = _block_cg([AtA, penalty], rhs, rtol=rtol, maxiter=2000, x0=x0) if np.any(rhs) \
+        else np.zeros((ncoef, 3))
     grid.values = values.reshape(shape + (3,))
     return grid
