@@ -14,7 +14,7 @@ import typer
 
 # the optimisation's defaults as the commands show them, kept equal to OptimiseOptions' by a test
 # (the solver module is imported only when a command runs: the CLI starts without NumPy/SciPy)
-_OPT_DEFAULTS = type("OptimiseDefaults", (), {"outer": 20, "tol": 0.01, "object_rounds": 1})
+_OPT_DEFAULTS = type("OptimiseDefaults", (), {"outer": 3, "tol": 0.01, "object_rounds": 1})
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Controllable motion of leaves and feathers in air (Shi et al. 2005 and beyond).")

@@ -48,7 +48,7 @@ class RunOptions:
     workers: int = 1
     time_limit: float = 5.0
     method: str = "lbfgs"
-    outer: int = 20  # the optimisation's defaults (OptimiseOptions'; tests/test_solver_schedule.py)
+    outer: int = 3  # the optimisation's defaults (OptimiseOptions'; tests/test_solver_schedule.py)
     iterations: int = 0
     window: int = 30
     gas_spacing: float = 4.0 / 14

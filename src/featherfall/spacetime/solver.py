@@ -65,7 +65,7 @@ class OptimiseOptions:
     c32: float = 0.5
     w: int = 3  # E_c temporal half-window, frames
     method: str = "lbfgs"
-    outer: int = 20  # passes at most (the optimisation stops earlier once converged, ``tol``)
+    outer: int = 3  # passes at most (earlier once converged, ``tol``; docs/design.md: why not to convergence)
     iterations: int = 0  # window steps per pass (0: no window sweeps; docs/design.md)
     window: int | None = 30
     memory: int = 8
@@ -495,9 +495,11 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     ``start_outer``).  ``on_iterate(X, V, outer)`` sees every accepted iterate (checkpoints);
     Ctrl-C returns the last accepted iterate with ``interrupted`` set.
 
-    Each outer pass: fit the vortices, evaluate E over all frames (forward SPH only), then
-    sweep the windows of frames in time order, each with the projected forward sweep and then
-    up to ``iterations`` projected L-BFGS (or gradient) steps.  Every accepted step lowers E."""
+    Each outer pass (module docstring): the force stage with the first object candidate, the
+    remaining object candidates, then (if ``iterations`` > 0) the windows of frames in time
+    order, each with the projected forward sweep and up to ``iterations`` projected L-BFGS (or
+    gradient) steps; the passes end once converged (``tol``) or after ``outer``.  Every accepted
+    step lowers E."""
     from .constraints import PathInfluence
 
     opts = opts or OptimiseOptions()
