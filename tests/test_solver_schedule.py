@@ -10,9 +10,9 @@ modelled, so the trust region must grow past what a fixed one allows."""
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from featherfall.planning import plan_scene, write_plan
-from featherfall.planning.plan import Plan
 from featherfall.scene import parse_scene
 from featherfall.spacetime.objectstep import object_step
 from featherfall.spacetime.problem import OptimisationProblem
@@ -21,6 +21,7 @@ from featherfall.spacetime.vortexfit import estimate_forces, needed_forces
 from featherfall.spacetime.windfit import fit_wind
 
 from conftest import constraint, feather_scene
+from test_objectstep import FRAMES, START, _problem
 from test_vortexfit import _simulate
 
 
@@ -55,34 +56,21 @@ def test_a_wind_refit_started_from_the_previous_field_reaches_the_same_field():
     ref = fit_wind(X, moved, dt, domain, **kw)
     warm = fit_wind(X, moved, dt, domain, initial=cold, **kw)
     np.testing.assert_allclose(warm.values, ref.values, atol=1e-7 * np.abs(ref.values).max())
-    # from the exact answer the solve takes no step
+    # the start is read: without iterations the solve returns it, the exact answer or not
+    d = np.arange(1.0, 9.0)
+    A = [sp.diags(d, format="csr")]
     B = np.ones((8, 3))
-    A = [np.diag(np.arange(1.0, 9.0))]
-    import scipy.sparse as sp
-    A = [sp.csr_matrix(A[0])]
-    x = windfit._block_cg(A, B, rtol=1e-12, maxiter=0, x0=B / np.arange(1.0, 9.0)[:, None])
-    np.testing.assert_array_equal(x, B / np.arange(1.0, 9.0)[:, None])
-    with pytest.raises(AssertionError):  # a wrong start without iterations stays wrong: x0 is read
-        np.testing.assert_allclose(windfit._block_cg(A, B, rtol=1e-12, maxiter=0, x0=np.zeros_like(B)),
-                                   B / np.arange(1.0, 9.0)[:, None])
+    exact = B / d[:, None]
+    np.testing.assert_array_equal(windfit._block_cg(A, B, rtol=1e-12, maxiter=0, x0=exact), exact)
+    assert not np.any(windfit._block_cg(A, B, rtol=1e-12, maxiter=0, x0=np.zeros_like(B)))
 
 
-FRAMES = 16
-START = (2.0, 3.5, 2.0)
-
-
-def _glide_problem(tmp_path, velocity=(0.3, -0.5, 0.1), extra=""):
+def _glide_problem(tmp_path, velocity=(0.3, -0.5, 0.1)):
     """One leaf without gas planned on a straight glide from START (not a free fall)."""
     t = np.arange(FRAMES)[:, None] / 30.0
-    c = np.asarray(START) + t * np.asarray(velocity)
     v = np.repeat(np.asarray([velocity], float), FRAMES, axis=0)
     v[0] = 0.0
-    scene = parse_scene(feather_scene("glide", FRAMES, {"a": START}, extra))
-    q = np.zeros((FRAMES, 1, 4))
-    q[..., 0] = 1
-    plan = Plan(["a"], 30.0, c[:, None], v[:, None], q, np.zeros((FRAMES, 1), np.int8), {})
-    npz, _ = write_plan(plan, tmp_path)
-    return OptimisationProblem.from_plan(scene, npz, gas_spacing=None)
+    return _problem(tmp_path, np.asarray(START) + t * np.asarray(velocity), v)
 
 
 def test_a_candidate_from_predictions_under_another_field_equals_the_candidate_under_its_own(tmp_path):

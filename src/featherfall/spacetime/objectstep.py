@@ -126,6 +126,9 @@ def spatial_targets(spatial, V: np.ndarray, members: list[np.ndarray]) -> tuple[
     return Q, U
 
 
+SAME_FIELD = object()  # object_step's default: the predictions were made under ``external`` itself
+
+
 @dataclass
 class ObjectStepResult:
     X: np.ndarray
@@ -161,7 +164,7 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
                 external: list[np.ndarray] | None, weights: dict[str, float], c32: float, w: int,
                 hard: ConstraintSet, project: ConstraintSet, *, trust_x: float = 0.05, trust_v: float = 0.3,
                 iterations: int = 3, spatial: tuple[np.ndarray, np.ndarray] | None = None,
-                c31: float = 0.0, external_base: list[np.ndarray] | None | str = "same") -> ObjectStepResult:
+                c31: float = 0.0, external_base=SAME_FIELD) -> ObjectStepResult:
     """One Gauss–Newton candidate for every object's path (module docstring).
 
     predicted[j] = (x̃ʲ, ṽʲ) of the object particles (rows ``np.concatenate(problem.members)``)
@@ -170,9 +173,9 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
     share and half-window; hard: the constraints whose radius-0 members fix frames; project:
     the constraints the candidate is projected onto (hard ones and the planned path's balls);
     spatial: ``spatial_targets`` of the current velocities (None: no spatial part), with E_c's
-    spatial share c31; external_base: the field ``predicted`` was made under when it is not
-    ``external`` (a refitted field tried with this candidate: the model's change from that field
-    to this one corrects the predictions, so one exact evaluation judges both)."""
+    spatial share c31; external_base: the field ``predicted`` was made under (a list or None) when
+    it is not ``external`` (a refitted field tried with this candidate: the model's change from that
+    field to this one corrects the predictions, so one exact evaluation judges both)."""
     p = problem.params
     F = len(X)
     dt = p.dt_frame
@@ -199,7 +202,7 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
         u = np.einsum("k,fkd->fd", wt, V[:, idx])
         Wp, okp = air[:, sel], ok[:, sel].astype(float)[..., None]
         ext = _cluster_field(external, wt, idx, F)
-        ext0 = ext if isinstance(external_base, str) else _cluster_field(external_base, wt, idx, F)
+        ext0 = ext if external_base is SAME_FIELD else _cluster_field(external_base, wt, idx, F)
         bx = np.stack([wt @ predicted[j][0][sel] for j in range(1, F)])
         bv = np.stack([wt @ predicted[j][1][sel] for j in range(1, F)])
         lo = hi = None

@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree
 
 from ..fields import ForceField, SpacetimeVortex
 from .constraints import ConstraintSet
+from .objectstep import SAME_FIELD, object_step, spatial_targets
 from .predictor import SPHPredictor
 from .problem import OptimisationProblem
 from .terms import SmoothnessTerm, spatial_mean_from_pairs
@@ -548,37 +549,37 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         o.refresh_neighbours(X, keep=cache + 4 * opts.w + 2)
         return o
 
+    def full(o, Xs, Vs):
+        """E over all frames under objective o at Xs, Vs (forward SPH only): (E, terms, the object
+        predictions, every particle's predicted velocity)."""
+        keep: dict = {}
+        pv = np.zeros_like(Vs)
+        e, _, _, parts = o.window(Xs, Vs, 0, F - 1).evaluate(Xs, Vs, grad=False, keep=keep, velocities=pv)
+        return e, parts, keep, pv
+
     def fresh(vs, wd):
         o = objective(vs, wd)
-        keep: dict = {}
-        pv = np.zeros_like(V)
-        e, _, _, parts = o.window(X, V, 0, F - 1).evaluate(X, V, grad=False, keep=keep, velocities=pv)
-        o.kept, o.predicted_v = keep, pv
+        e, parts, o.kept, o.predicted_v = full(o, X, V)
         return o, (_Totals(o, parts) if np.isfinite(e) else None)
 
     trust = {"x": opts.object_trust}  # the object stage's trust region on centres, kept across passes
     ratio_v = opts.object_trust_velocity / opts.object_trust
 
-    def candidate(o, cs, spatial, external_base="same"):
+    def candidate(o, cs, spatial, external_base=SAME_FIELD):
         """One Gauss–Newton candidate on the objects' paths from ``base`` (the predictions at X, V),
         evaluated exactly under objective o; the trust region follows it (docs/design.md): twice as
         large after one that reached its bound and gained at least half of what its model
         predicted, half as large after one that gained less than a quarter of it or was refused.
         Returns (E, terms, candidate, object predictions, all velocities), or None if it was refused
         or its model gains less than ``object_min_gain`` (then it is not evaluated)."""
-        from .objectstep import object_step
-
         tx = trust["x"]
         cand = object_step(problem, X, V, base, o.external, o.w, opts.c32, opts.w, hard, cs,
                            trust_x=tx, trust_v=tx * ratio_v, iterations=opts.object_iterations,
                            spatial=spatial, c31=opts.c31, external_base=external_base)
         modelled = cand.model_before - cand.model_after
-        if isinstance(external_base, str) and modelled < opts.object_min_gain * totals.value:
+        if external_base is SAME_FIELD and modelled < opts.object_min_gain * totals.value:
             return None  # the model sees less than the least worthwhile gain: save the exact evaluation
-        keep: dict = {}
-        pv = np.zeros_like(V)
-        e, _, _, parts = o.window(cand.X, cand.V, 0, F - 1).evaluate(cand.X, cand.V, grad=False, keep=keep,
-                                                                      velocities=pv)
+        e, parts, keep, pv = full(o, cand.X, cand.V)
         if not (np.isfinite(e) and e < totals.value):
             trust["x"] = max(tx / 2, opts.object_trust / 16)
             return None
@@ -597,8 +598,6 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         counters["objects"] += 1
 
     def spatial_of(o):
-        from .objectstep import spatial_targets
-
         # E_c's spatial part as each cluster sees it, from the velocities at the stage's start
         return spatial_targets(o.smooth.spatial, V, problem.members) if opts.c31 > 0 else None
 
@@ -612,10 +611,9 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             if stop():
                 return
             if not base:
-                base = {}
-                pv = np.zeros_like(V)
-                e0, _, _, p0 = obj.window(X, V, 0, F - 1).evaluate(X, V, grad=False, keep=base, velocities=pv)
+                e0, p0, base, pv = full(obj, X, V)
                 if not np.isfinite(e0):
+                    base = {}
                     return
                 totals, obj.predicted_v = _Totals(obj, p0), pv
             before = totals.value
