@@ -165,3 +165,57 @@ def test_spatial_targets_give_the_exact_change_of_e_c_spatial_part(tmp_path):
             exact = spatial_part(V1, j) - spatial_part(V2, j)
             model = Q[o, j] * (np.sum((u1 - U[o, j]) ** 2) - np.sum((u2 - U[o, j]) ** 2))
             np.testing.assert_allclose(model, exact, rtol=1e-9, atol=1e-12)
+
+
+def test_the_chain_jacobian_matches_finite_differences(tmp_path):
+    """The analytic Jacobian of each object's residual (drag through the substeps, transitions,
+    E_c's temporal and spatial rows) against central differences, away from the current iterate."""
+    from featherfall.spacetime.objectstep import object_chains, spatial_targets
+
+    scene = parse_scene(SMALL)
+    npz, _ = write_plan(plan_scene(scene), tmp_path)
+    prob = OptimisationProblem.from_plan(scene, npz, gas_spacing=1.0, particles_per_object=3)
+    X, V = prob.constraints.project(prob.X0, prob.V0)
+    opts = OptimiseOptions()
+    obj, keep, _ = _predicted(prob, X, V, opts)
+    assert max(prob.params.drag) > 0  # the drag's derivative is exercised
+    rng = np.random.default_rng(8)
+    ext = [rng.normal(size=X[0].shape) for _ in range(len(X))]
+    spatial = spatial_targets(obj.smooth.spatial, V, prob.members)
+    chains = list(object_chains(prob, X, V, keep, ext, obj.w, opts.c32, opts.w, prob.constraints,
+                                spatial, opts.c31))
+    assert len(chains) == len(prob.members)
+    for _, _, ch in chains:
+        z = ch.z0() + 0.02 * rng.normal(size=ch.z0().size)
+        J = ch.jacobian(z).toarray()
+        eps = 1e-6
+        for col in rng.choice(z.size, size=40, replace=False):
+            dz = np.zeros_like(z)
+            dz[col] = eps
+            fd = (ch.residual(z + dz) - ch.residual(z - dz)) / (2 * eps)
+            np.testing.assert_allclose(J[:, col], fd, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(fd).max()))
+
+
+def test_air_velocities_are_the_shepard_average_of_the_gas_in_reach():
+    """Against a brute-force sum over every gas particle of every frame."""
+    from featherfall.sph.kernels import kernel
+
+    from featherfall.spacetime.objectstep import air_velocities
+
+    rng = np.random.default_rng(9)
+    F, n, h = 4, 300, 0.2
+    X = rng.uniform(0, 2, size=(F, n, 3))
+    V = rng.normal(size=(F, n, 3))
+    kind = np.zeros(n, np.int8)
+    rows = np.arange(290, 300)
+    kind[rows] = 1
+    X[1, 299] = 50.0  # far from all gas: no air there
+    W, ok = air_velocities(X, V, kind, rows, h)
+    assert not ok[1, -1] and ok.sum() >= 25
+    for j in range(F - 1):
+        for r, i in enumerate(rows):
+            w = kernel(np.linalg.norm(X[j, :290] - X[j, i], axis=1), h)
+            if w.sum() > 0:
+                np.testing.assert_allclose(W[j, r], w @ V[j, :290] / w.sum(), rtol=1e-12, atol=1e-14)
+            else:
+                assert not ok[j, r] and not np.any(W[j, r])

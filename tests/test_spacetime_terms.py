@@ -141,3 +141,25 @@ def test_bad_weights():
         SmoothnessTerm([], w=1, c31=0.6, c32=0.6)
     with pytest.raises(ValueError, match="window"):
         SmoothnessTerm([], w=0)
+
+
+def test_operator_from_pairs_equals_the_one_from_neighbour_lists():
+    # the direct CSR build against the list-based operator, on a random cloud with isolated points
+    from scipy.spatial import cKDTree
+
+    from featherfall.spacetime.solver import NeighbourOperators
+    from featherfall.spacetime.terms import spatial_mean_from_pairs
+
+    rng = np.random.default_rng(4)
+    x = rng.uniform(0, 3, size=(400, 3))
+    r = 0.35
+    tree = cKDTree(x)
+    lists = [np.array(nb) for nb in tree.query_ball_point(x, r)]
+    ref = spatial_mean_operator(lists, len(x))
+    pairs = tree.query_pairs(r, output_type="ndarray")
+    A = spatial_mean_from_pairs(pairs, len(x))
+    assert abs(A - ref).max() < 1e-15
+    assert np.any(A.getnnz(axis=1) == 0)  # some points have no neighbour: empty rows
+    ops = NeighbourOperators(x[None], r)
+    assert abs(ops[0] - ref).max() < 1e-15
+    assert spatial_mean_from_pairs(np.zeros((0, 2), int), 5).nnz == 0

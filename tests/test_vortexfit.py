@@ -122,3 +122,90 @@ def test_bounded_fit_recovers_the_vortex_and_keeps_an_ill_posed_fit_physical():
     assert 0.37 - 1e-9 <= v.core_radius <= 2.0 + 1e-9
     assert abs(v.strength) <= hi[6] + 1e-9
     assert 0.5 * np.linalg.norm(np.subtract(v.p2, v.p1)) <= np.exp(hi[5]) + 1e-9
+
+
+def _random_thetas(rng, k):
+    """Packed parameters: centres near the origin, any axis, half-length 0.2-2 m, strength of
+    either sign, durations 0.3-3 s, cores 0.1-0.6 m."""
+    out = []
+    for _ in range(k):
+        out.append(np.concatenate([rng.normal(scale=0.3, size=3), rng.uniform(-np.pi, np.pi, 1),
+                                   rng.uniform(-1.5, 1.5, 1), rng.uniform(np.log(0.2), np.log(2.0), 1),
+                                   rng.uniform(1, 5, 1) * rng.choice([-1, 1]), rng.uniform(0, 1, 1),
+                                   rng.uniform(np.log(0.3), np.log(3.0), 1),
+                                   rng.uniform(np.log(0.1), np.log(0.6), 1)]))
+    return out
+
+
+def test_numba_residual_matches_the_python_model():
+    from featherfall.spacetime.vortexfit import _model, _residual_nb, _unpack
+
+    rng = np.random.default_rng(3)
+    for theta in _random_thetas(rng, 8):
+        pts = rng.normal(scale=0.8, size=(40, 3))
+        pts[0] = _unpack(theta).p1  # on a pole: the kernel's guard gives no force there
+        t = rng.uniform(-0.5, 1.5, 40)
+        f = rng.normal(size=(40, 3))
+        want = (_model(theta, pts, t) - f).ravel()
+        got = _residual_nb(theta, pts, t, f)
+        assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
+        zero = theta.copy()
+        zero[6] = 0.0
+        np.testing.assert_array_equal(_residual_nb(zero, pts, t, f), -f.ravel())
+
+
+def test_analytic_jacobian_matches_central_differences():
+    from featherfall.spacetime.vortexfit import _jacobian_nb, _residual_nb
+
+    rng = np.random.default_rng(4)
+    for theta in _random_thetas(rng, 8):
+        pts = rng.normal(scale=0.8, size=(30, 3))
+        t = rng.uniform(-0.5, 1.5, 30)
+        f = np.zeros((30, 3))
+        J = _jacobian_nb(theta, pts, t)
+        assert J.shape == (90, 10)
+        for k in range(10):
+            h = 1e-5 * max(1.0, abs(theta[k]))
+            e = np.zeros(10)
+            e[k] = h
+            fd = (_residual_nb(theta + e, pts, t, f) - _residual_nb(theta - e, pts, t, f)) / (2 * h)
+            scale = np.abs(fd).max() + 1e-12
+            assert np.abs(J[:, k] - fd).max() <= 1e-6 * scale, k
+
+
+def _stretch(rng, n=40):
+    """A known vortex and its forces, with 5 % noise, on an object's curved path over 1 s."""
+    c = np.array([2.0, 2.1, 1.9])
+    axis = np.array([0.3, 0.9, -0.3]) / np.linalg.norm([0.3, 0.9, -0.3])
+    v = SpacetimeVortex(tuple(c - 0.5 * axis), tuple(c + 0.5 * axis), 2.5, 0.45, 0.9, 0.3)
+    t = np.linspace(0.0, 1.0, n)
+    w = np.cross(axis, [1.0, 0.0, 0.0])
+    w /= np.linalg.norm(w)
+    pts = c - 0.6 * w + np.outer(t, 1.2 * w) + np.outer(np.sin(np.pi * t), 0.3 * np.cross(axis, w))
+    f = np.stack([v.evaluate(p[None], tt)[0] for p, tt in zip(pts, t)])
+    f += 0.05 * np.sqrt(np.mean(np.sum(f ** 2, 1))) * rng.normal(size=f.shape) / np.sqrt(3)
+    return pts, t, f
+
+
+def test_fit_matches_the_python_residual_with_a_numerical_jacobian():
+    """The Numba residual with the analytic Jacobian reaches the fit that the Python model with
+    scipy's 2-point Jacobian reaches, from the same start within the same bounds."""
+    from scipy.optimize import least_squares
+
+    from featherfall.spacetime.vortexfit import _model, _start_and_bounds, _unpack
+
+    domain = ((0.0, 0.0, 0.0), (4.0, 4.0, 4.0))
+    for seed, n in ((5, 25), (6, 40), (7, 60)):
+        pts, t, f = _stretch(np.random.default_rng(seed), n)
+        start, bounds = _start_and_bounds(pts, t, f, None, domain, 0.1)
+        old = least_squares(lambda th: (_model(th, pts, t) - f).ravel(), start, method="trf", max_nfev=400,
+                            x_scale="jac", bounds=bounds)
+        fit = fit_vortex(pts, t, f, domain=domain, min_core=0.1)
+        assert fit.success
+        old_rel = float(np.sqrt(np.mean(old.fun ** 2) * 3)) / fit.rms_force
+        assert abs(fit.relative_residual - old_rel) < 1e-6
+        ov, v = _unpack(old.x), fit.vortex
+        assert abs(abs(float(np.dot(v.axis, ov.axis))) - 1) < 1e-4
+        assert np.linalg.norm(v.centre - ov.centre) < 1e-3
+        for tt in (0.25, 0.5, 0.75):
+            np.testing.assert_allclose(v.evaluate(pts, tt), ov.evaluate(pts, tt), atol=1e-3 * fit.rms_force)

@@ -115,6 +115,18 @@ def test_a_field_linear_in_space_and_time_is_recovered_exactly_by_the_wind_latti
         np.testing.assert_allclose(w.evaluate(q, t), truth(q, t), atol=1e-6)
     ext = external_field([], X, dt, w)
     np.testing.assert_allclose(ext[7], truth(X[6], 6 * dt), atol=1e-6)
+    # one system (band built once) fits two force sets: each is recovered on its own
+    from featherfall.spacetime.windfit import WindSystem
+
+    system = WindSystem(X, dt, domain, nodes=5, frames_per_node=5, smoothness=1e-2)
+    B = rng.normal(size=(3, 3))
+    other = np.zeros_like(X)
+    for j in range(1, F):
+        other[j] = X[j - 1] @ B.T - 0.7 * (j - 1) * dt
+    w2, w1 = system.fit(other, rtol=1e-12), system.fit(forces, rtol=1e-12)
+    for t in (0.0, 0.31, 0.6):
+        np.testing.assert_allclose(w1.evaluate(q, t), truth(q, t), atol=1e-6)
+        np.testing.assert_allclose(w2.evaluate(q, t), q @ B.T - 0.7 * t, atol=1e-6)
 
 
 def test_wind_lattice_interpolates_its_nodes():
@@ -162,3 +174,51 @@ def test_wind_normal_matrix_matches_the_design_matrix_and_the_solve_matches_a_di
         x = windfit._block_cg([windfit._band_matrix(band, shape), pen], rhs, rtol=1e-12, maxiter=5000)
         direct = np.stack([spsolve((W.T @ W + pen).tocsc(), rhs[:, c]) for c in range(3)], axis=1)
         assert np.abs(x - direct).max() <= 1e-8 * np.abs(direct).max(), (nodes, nt, np.abs(x - direct).max())
+
+
+def test_the_matrix_free_normal_operator_equals_the_assembled_matrices():
+    """``_NormalOperator`` (band product plus second-difference penalty, in parallel) against the
+    band's CSR matrix plus λ DᵀD + ελ I assembled by SciPy, on lattices with axes of 2 to 5 nodes;
+    its diagonal too."""
+    import scipy.sparse as sp
+
+    from featherfall.spacetime import windfit
+
+    rng = np.random.default_rng(12)
+    for nt, nodes in ((2, 2), (4, 3), (5, 4), (3, 5)):
+        grid = WindGrid(np.zeros(3), np.full(3, 2.0), np.linspace(0.0, 1.0, nt), np.zeros((nt, nodes, nodes, nodes, 3)))
+        shape = grid.shape
+        ncoef = int(np.prod(shape))
+        band = np.zeros((ncoef, 81))
+        rhs = np.zeros((ncoef, 3))
+        slots = np.zeros((81, ncoef))
+        for t in rng.uniform(0.0, 1.0, size=5):
+            idx, w = grid.weights(rng.uniform(-0.2, 2.2, size=(50, 3)), t)
+            windfit._accumulate(np.ascontiguousarray(idx), np.ascontiguousarray(w), rng.normal(size=(50, 3)),
+                                windfit._corner_codes(), band, rhs)
+            windfit._accumulate_slots(idx, w, windfit._corner_codes(), slots)
+        np.testing.assert_array_equal(slots, band.T)  # the slot-major accumulation is the same band
+        lam = 0.37
+        D = windfit._second_differences(shape)
+        M = windfit._band_matrix(band, shape) + lam * (D.T @ D) + 1e-6 * lam * sp.identity(ncoef)
+        op = windfit._NormalOperator(band, shape, lam)
+        x = rng.normal(size=(ncoef, 3))
+        np.testing.assert_allclose(op @ x, M @ x, rtol=0, atol=1e-12 * np.abs(M @ x).max())
+        np.testing.assert_allclose(op @ x[:, :1], M @ x[:, :1], rtol=0, atol=1e-12 * np.abs(M @ x).max())
+        np.testing.assert_allclose(op.diagonal(), M.diagonal(), rtol=1e-14, atol=1e-14)
+
+
+def test_lattice_weights_equal_the_numpy_reference():
+    """The Numba hat weights against the NumPy formulas, bit for bit, points inside and outside
+    the lattice, times inside and beyond the time nodes, a single time node too."""
+    rng = np.random.default_rng(13)
+    for nt in (1, 2, 7):
+        g = WindGrid(np.array([0.0, -1.0, 0.5]), np.array([2.0, 3.0, 1.5]), np.linspace(0.0, 1.0, nt),
+                     np.zeros((nt, 4, 5, 3, 3)))
+        pts = rng.uniform(-1.0, 4.0, size=(200, 3))
+        for t in (-0.3, 0.0, 0.37, 1.0, 2.5):
+            idx, w = g.weights(pts, t)
+            ridx, rw = g._weights_reference(pts, t)
+            np.testing.assert_array_equal(idx, ridx)
+            np.testing.assert_array_equal(w, rw)
+            np.testing.assert_allclose(w.sum(axis=1), 1.0, rtol=1e-12)

@@ -29,8 +29,10 @@ c1 E_x + c2 E_v over its particles and E_c (c3 c32 the temporal part; c3 c31 the
 every other velocity held, below), within a trust region (a box of ``trust_x``
 metres and ``trust_v`` m/s about the current iterate, because the air is frozen at the
 current positions, intersected with the boxes inscribed in the balls of radius > 0 — the planned
-path's and the user's — so the step keeps to them without being cut by the projection).  scipy's ``least_squares`` (trust-region reflective, the Jacobian by finite
-differences over its band, grouped so ~8 frames' columns share one evaluation) solves it.
+path's and the user's — so the step keeps to them without being cut by the projection).  scipy's ``least_squares`` (trust-region reflective, LSMR on the sparse Jacobian) solves it, with the
+exact Jacobian: the model's 6 × 6 derivative per transition is carried through its substeps
+(the drag's derivative −k (|s| I + s sᵀ/|s|), s the slip; a clamped coordinate's rows zero), so
+each iteration costs one model pass instead of a finite difference over the band.
 
 E_c's spatial part, for a rigid cluster moving with velocity u in frame j and everything else
 held: each row r = v − A v of the frame's averaging operator A that reads the cluster is affine in
@@ -48,6 +50,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
@@ -72,57 +75,97 @@ def air_velocities(X: np.ndarray, V: np.ndarray, kind: np.ndarray, rows: np.ndar
     for j in range(F - 1):
         xg, vg = X[j, gas], V[j, gas]
         pts = X[j, rows]
-        near = cKDTree(pts).query_ball_tree(cKDTree(xg), 2 * h)
-        for i, nb in enumerate(near):
-            if not nb:
-                continue
-            w = kernel(np.linalg.norm(xg[nb] - pts[i], axis=1), h)
-            s = float(w.sum())
-            if s > 0:
-                W[j, i] = w @ vg[nb] / s
-                ok[j, i] = True
+        near = cKDTree(xg).query_ball_point(pts, 2 * h)
+        counts = np.fromiter((len(nb) for nb in near), dtype=np.int64, count=len(near))
+        if not counts.sum():
+            continue
+        owner = np.repeat(np.arange(len(rows)), counts)
+        other = np.concatenate([np.asarray(nb, dtype=np.int64) for nb in near if nb])
+        w = kernel(np.linalg.norm(xg[other] - pts[owner], axis=1), h)
+        s = np.bincount(owner, weights=w, minlength=len(rows))
+        sums = np.stack([np.bincount(owner, weights=w * vg[other, d], minlength=len(rows)) for d in range(3)], axis=1)
+        has = s > 0
+        W[j, has] = sums[has] / s[has, None]
+        ok[j, has] = True
     return W, ok
+
+
+@nb.njit(cache=True)
+def _spatial_frame(indptr, indices, data, V, owner, Q, U, j):
+    """One frame of :func:`spatial_targets` from the CSR arrays of its averaging operator:
+    accumulates Q[o, j] and the numerator of ū[o, j] (U[o, j]) over every row that reads object
+    o's cluster (``owner[p]``: the object of particle p, −1 for gas)."""
+    n = V.shape[0]
+    nobj = Q.shape[0]
+    s_w = np.zeros(nobj)
+    own = np.zeros((nobj, 3))
+    seen = np.zeros(nobj, dtype=np.bool_)
+    touched = np.empty(nobj, dtype=np.int64)
+    for r in range(n):
+        a, b = indptr[r], indptr[r + 1]
+        if a == b:
+            continue  # no neighbours: no spatial row
+        av0 = av1 = av2 = 0.0
+        nt = 0
+        for s in range(a, b):
+            c = indices[s]
+            w = data[s]
+            av0 += w * V[c, 0]
+            av1 += w * V[c, 1]
+            av2 += w * V[c, 2]
+            o = owner[c]
+            if o >= 0:
+                if not seen[o]:
+                    seen[o] = True
+                    touched[nt] = o
+                    nt += 1
+                s_w[o] += w
+                own[o, 0] += w * V[c, 0]
+                own[o, 1] += w * V[c, 1]
+                own[o, 2] += w * V[c, 2]
+        mine = owner[r]
+        if mine >= 0 and not seen[mine]:  # the cluster's row reads none of its own particles
+            seen[mine] = True
+            touched[nt] = mine
+            nt += 1
+        for t in range(nt):
+            o = touched[t]
+            rest0, rest1, rest2 = av0 - own[o, 0], av1 - own[o, 1], av2 - own[o, 2]
+            if o == mine:  # r = (1 − a) u − rest
+                coef = 1.0 - s_w[o]
+                Q[o, j] += coef * coef
+                U[o, j, 0] += coef * rest0
+                U[o, j, 1] += coef * rest1
+                U[o, j, 2] += coef * rest2
+            else:  # r = (v_r − rest) − β u
+                beta = s_w[o]
+                Q[o, j] += beta * beta
+                U[o, j, 0] += beta * (V[r, 0] - rest0)
+                U[o, j, 1] += beta * (V[r, 1] - rest1)
+                U[o, j, 2] += beta * (V[r, 2] - rest2)
+            seen[o] = False
+            s_w[o] = 0.0
+            own[o, 0] = own[o, 1] = own[o, 2] = 0.0
 
 
 def spatial_targets(spatial, V: np.ndarray, members: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """E_c's spatial part as seen by each rigid cluster (module docstring): for object o and frame
     j, the weight Q[o, j] and target ū[o, j] (m/s) with Σ_rows |v − A v|² = Q |u − ū|² + const over
     the rows that read the cluster, u its velocity.  ``spatial[j]``: frame j's averaging operator
-    (csr, rows without neighbours empty); members: each object's particle indices (contiguous)."""
+    (csr, rows without neighbours empty); members: each object's particle indices.  One Numba pass
+    over each frame's operator (``_spatial_frame``)."""
     F = len(V)
     Q = np.zeros((len(members), F))
     U = np.zeros((len(members), F, 3))
+    owner = np.full(V.shape[1], -1, dtype=np.int64)
+    for o, R in enumerate(members):
+        owner[np.asarray(R)] = o
     for j in range(F):
         A = spatial[j]
-        has = np.diff(A.indptr) > 0
-        Vj = V[j]
-        Av = A @ Vj
-        C = A.tocsc()
-        for o, R in enumerate(members):
-            lo, hi = int(R[0]), int(R[-1]) + 1
-            a, b = C.indptr[lo], C.indptr[hi]
-            rows, vals = C.indices[a:b], C.data[a:b]
-            cols = np.repeat(np.arange(lo, hi), np.diff(C.indptr[lo:hi + 1]))
-            touched, inv = np.unique(rows, return_inverse=True)
-            s_w = np.bincount(inv, weights=vals, minlength=touched.size)
-            own = np.stack([np.bincount(inv, weights=vals * Vj[cols, d], minlength=touched.size)
-                            for d in range(3)], axis=1)
-            rest = Av[touched] - own  # each touched row's average over the others
-            mine = (touched >= lo) & (touched < hi)
-            # the cluster's rows (those with own neighbours; below, those without)
-            coef_own = 1.0 - s_w[mine]
-            q = float(np.sum(coef_own ** 2))
-            lin = (coef_own[:, None] * rest[mine]).sum(axis=0)
-            alone = np.setdiff1d(np.arange(lo, hi)[has[lo:hi]], touched)
-            q += float(alone.size)
-            lin += Av[alone].sum(axis=0)
-            # the neighbours' rows: r = (v_g − rest_g) − β u
-            beta = s_w[~mine]
-            alpha = Vj[touched[~mine]] - rest[~mine]
-            q += float(np.sum(beta ** 2))
-            lin += (beta[:, None] * alpha).sum(axis=0)
-            Q[o, j] = q
-            U[o, j] = lin / q if q > 0 else 0.0
+        _spatial_frame(A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data, np.ascontiguousarray(V[j]),
+                       owner, Q, U, j)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        U = np.where(Q[..., None] > 0, U / Q[..., None], 0.0)
     return Q, U
 
 
@@ -160,6 +203,172 @@ def _fixed_frames(cs: ConstraintSet, o: int, F: int) -> tuple[np.ndarray, np.nda
     return pos, vel
 
 
+class _Chain:
+    """One object's least-squares problem of the object stage (module docstring): the residual of
+    its transitions, E_c's temporal rows and the spatial rows over the free centres and velocities
+    z, and the residual's exact Jacobian (sparse, analytic through the model's substeps)."""
+
+    def __init__(self, c, u, ci, ui, bx, bv, W, ok, k, ext, ext0, g, dts, substeps, lo, hi, T, has_t,
+                 sx, sv, st, ss, ubar):
+        self.c, self.u, self.ci, self.ui = c, u, ci, ui
+        self.bx, self.bv, self.W, self.ok, self.k, self.ext = bx, bv, W, ok, k, ext
+        self.g, self.dts, self.substeps, self.lo, self.hi = g, dts, substeps, lo, hi
+        self.T, self.has_t, self.sx, self.sv, self.st, self.ss, self.ubar = T, has_t, sx, sv, st, ss, ubar
+        self.m0x, self.m0v = self.model(c[:-1], u[:-1], ext0)[:2]
+        F = len(c)
+        self.col_c = np.full(F, -1)
+        self.col_c[ci] = 3 * np.arange(ci.size)
+        self.col_u = np.full(F, -1)
+        self.col_u[ui] = 3 * ci.size + 3 * np.arange(ui.size)
+
+    def model(self, c0, u0, ext=None, jac=False):
+        """The model's centres and velocities after one frame from each (c0, u0) row, and with
+        ``jac`` their derivatives (n, 3, 3) d(c, u)/d(c0, u0): (Jcc, Jcu, Juc, Juu)."""
+        ext = self.ext if ext is None else ext
+        cc, uu = c0.copy(), u0.copy()
+        n = len(cc)
+        if jac:
+            eye = np.broadcast_to(np.eye(3), (n, 3, 3))
+            Jcc, Jcu, Juc, Juu = eye.copy(), np.zeros((n, 3, 3)), np.zeros((n, 3, 3)), eye.copy()
+        for _ in range(self.substeps):
+            slip = self.W - uu[:, None, :]
+            speed = np.linalg.norm(slip, axis=2, keepdims=True)
+            drag = (self.k * speed * slip * self.ok).mean(axis=1)
+            if jac:
+                # d(k |s| s)/du = −k (|s| I + s sᵀ / |s|), s = W − u, averaged over the particles
+                inv = np.divide(1.0, speed, out=np.zeros_like(speed), where=speed > 0)
+                outer = np.einsum("npa,npb->npab", slip * inv, slip)
+                D = -self.k * ((speed[..., None] * np.eye(3) + outer) * self.ok[..., None]).mean(axis=1)
+                M = np.eye(3) + self.dts * D
+                Juc, Juu = M @ Juc, M @ Juu
+            uu = uu + self.dts * (self.g + ext + drag)
+            cc = cc + self.dts * uu
+            if jac:
+                Jcc, Jcu = Jcc + self.dts * Juc, Jcu + self.dts * Juu
+            if self.lo is not None:
+                below, above = cc < self.lo, cc > self.hi
+                cc = np.clip(cc, self.lo, self.hi)
+                stopped = (below & (uu < 0)) | (above & (uu > 0))
+                uu = np.where(stopped, 0.0, uu)
+                if jac:  # a clamped coordinate no longer follows the start state
+                    held, zero = (below | above)[..., None], stopped[..., None]
+                    Jcc, Jcu = np.where(held, 0.0, Jcc), np.where(held, 0.0, Jcu)
+                    Juc, Juu = np.where(zero, 0.0, Juc), np.where(zero, 0.0, Juu)
+        if jac:
+            return cc, uu, (Jcc, Jcu, Juc, Juu)
+        return cc, uu, None
+
+    def unpack(self, z):
+        cc, uu = self.c.copy(), self.u.copy()
+        cc[self.ci] = z[:3 * self.ci.size].reshape(-1, 3)
+        uu[self.ui] = z[3 * self.ci.size:].reshape(-1, 3)
+        return cc, uu
+
+    def z0(self):
+        return np.concatenate([self.c[self.ci].ravel(), self.u[self.ui].ravel()])
+
+    def residual(self, z):
+        cc, uu = self.unpack(z)
+        mx, mv, _ = self.model(cc[:-1], uu[:-1])
+        rx = self.bx + mx - self.m0x - cc[1:]
+        rv = self.bv + mv - self.m0v - uu[1:]
+        rt = np.where(self.has_t[:, None], uu - self.T @ uu, 0.0)
+        return np.concatenate([self.sx * rx.ravel(), self.sv * rv.ravel(), self.st * rt.ravel(),
+                               (self.ss * (uu - self.ubar)).ravel()])
+
+    def jacobian(self, z):
+        """d residual / dz, sparse (rows of :meth:`residual`, columns of z)."""
+        cc, uu = self.unpack(z)
+        F = len(cc)
+        _, _, (Jcc, Jcu, Juc, Juu) = self.model(cc[:-1], uu[:-1], jac=True)
+        rows, cols, vals = [], [], []
+        a3 = np.arange(3)
+        eye = np.eye(3)
+
+        def block(r0, col, B):
+            """3×3 blocks B (m, 3, 3) at row offsets r0 (m,) and column offsets col (m,), skipping fixed
+            frames (col −1)."""
+            keep = col >= 0
+            if not np.any(keep):
+                return
+            r0, col, B = r0[keep], col[keep], B[keep]
+            rows.append(np.repeat(r0[:, None] + a3, 3, axis=1).ravel())
+            cols.append(np.tile(col[:, None] + a3, (1, 3)).ravel())
+            vals.append(B.reshape(len(r0), 9).ravel())
+
+        j = np.arange(1, F)
+        rx0, rv0, rt0, rs0 = 3 * (j - 1), 3 * (F - 1) + 3 * (j - 1), 6 * (F - 1), 6 * (F - 1) + 3 * F
+        cprev, uprev = self.col_c[j - 1], self.col_u[j - 1]
+        block(rx0, cprev, self.sx * Jcc)
+        block(rx0, uprev, self.sx * Jcu)
+        block(rx0, self.col_c[j], np.broadcast_to(-self.sx * eye, (F - 1, 3, 3)))
+        block(rv0, cprev, self.sv * Juc)
+        block(rv0, uprev, self.sv * Juu)
+        block(rv0, self.col_u[j], np.broadcast_to(-self.sv * eye, (F - 1, 3, 3)))
+        f = np.arange(F)
+        ht = self.has_t
+        block(rt0 + 3 * f[ht], self.col_u[f[ht]], np.broadcast_to(self.st * eye, (int(ht.sum()), 3, 3)))
+        Tc = self.T.tocoo()
+        tr, tk = Tc.row[ht[Tc.row]], Tc.col[ht[Tc.row]]
+        tv = Tc.data[ht[Tc.row]]
+        block(rt0 + 3 * tr, self.col_u[tk], -self.st * tv[:, None, None] * eye)
+        block(rs0 + 3 * f, self.col_u[f], self.ss[:, 0][:, None, None] * eye)
+        n = 3 * (self.ci.size + self.ui.size)
+        m = 6 * (F - 1) + 6 * F
+        if not rows:
+            return sp.csr_matrix((m, n))
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, n))
+
+
+def object_chains(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tuple[np.ndarray, np.ndarray]],
+                  external: list[np.ndarray] | None, weights: dict[str, float], c32: float, w: int,
+                  hard: ConstraintSet, spatial: tuple[np.ndarray, np.ndarray] | None = None, c31: float = 0.0,
+                  external_base=SAME_FIELD):
+    """Each object's least-squares problem (arguments as :func:`object_step`): yields (object, its
+    particle indices, its :class:`_Chain`), skipping objects with no free frame."""
+    p = problem.params
+    F = len(X)
+    dts = p.dt_frame / p.substeps
+    g = np.asarray(p.gravity, float)
+    rows = np.concatenate(problem.members)
+    air, ok = air_velocities(X, V, problem.kind, rows, p.h)
+    T = temporal_mean_operator(F, w).tocsr()
+    has_t = T.getnnz(axis=1) > 0
+    lo_box = hi_box = None
+    if p.box is not None:
+        lo_box, hi_box = (np.asarray(a, float) for a in p.box)
+    start = 0
+    for o, idx in enumerate(problem.members):
+        P = len(idx)
+        sel = slice(start, start + P)
+        start += P
+        wt = problem.constraints.weights[o]
+        k = p.drag[o] if o < len(p.drag) else 0.0
+        c = np.einsum("k,fkd->fd", wt, X[:, idx])
+        u = np.einsum("k,fkd->fd", wt, V[:, idx])
+        ext = _cluster_field(external, wt, idx, F)
+        ext0 = ext if external_base is SAME_FIELD else _cluster_field(external_base, wt, idx, F)
+        bx = np.stack([wt @ predicted[j][0][sel] for j in range(1, F)])
+        bv = np.stack([wt @ predicted[j][1][sel] for j in range(1, F)])
+        lo = hi = None
+        if lo_box is not None:
+            off = X[0, idx] - c[0]
+            lo, hi = lo_box - off.min(axis=0), hi_box - off.max(axis=0)
+        fix_c, fix_u = _fixed_frames(hard, o, F)
+        fix_c[0] = fix_u[0] = True  # frame 0 has no transition into it: the start state stays
+        ci, ui = np.flatnonzero(~fix_c), np.flatnonzero(~fix_u)
+        if ci.size + ui.size == 0:
+            continue
+        sx, sv, st = np.sqrt(P * weights["E_x"]), np.sqrt(P * weights["E_v"]), np.sqrt(P * weights["E_c"] * c32)
+        if spatial is not None:
+            ss = np.sqrt(weights["E_c"] * c31 * spatial[0][o])[:, None]
+            ubar = spatial[1][o]
+        else:
+            ss, ubar = np.zeros((F, 1)), np.zeros((F, 3))
+        yield o, idx, _Chain(c, u, ci, ui, bx, bv, air[:, sel], ok[:, sel].astype(float)[..., None], k, ext, ext0,
+                             g, dts, p.substeps, lo, hi, T, has_t, sx, sv, st, ss, ubar)
+
+
 def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tuple[np.ndarray, np.ndarray]],
                 external: list[np.ndarray] | None, weights: dict[str, float], c32: float, w: int,
                 hard: ConstraintSet, project: ConstraintSet, *, trust_x: float = 0.05, trust_v: float = 0.3,
@@ -176,84 +385,15 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
     spatial share c31; external_base: the field ``predicted`` was made under (a list or None) when
     it is not ``external`` (a refitted field tried with this candidate: the model's change from that
     field to this one corrects the predictions, so one exact evaluation judges both)."""
-    p = problem.params
     F = len(X)
-    dt = p.dt_frame
-    dts = dt / p.substeps
-    g = np.asarray(p.gravity, float)
-    rows = np.concatenate(problem.members)
-    air, ok = air_velocities(X, V, problem.kind, rows, p.h)
-    T = temporal_mean_operator(F, w).tocsr()
-    has_t = T.getnnz(axis=1) > 0
-    lo_box = hi_box = None
-    if p.box is not None:
-        lo_box, hi_box = (np.asarray(a, float) for a in p.box)
     Xn, Vn = X.copy(), V.copy()
     before = after = 0.0
     moved = 0.0
-    start = 0
-    for o, idx in enumerate(problem.members):
-        P = len(idx)
-        sel = slice(start, start + P)
-        start += P
-        wt = problem.constraints.weights[o]
-        k = p.drag[o] if o < len(p.drag) else 0.0
-        c = np.einsum("k,fkd->fd", wt, X[:, idx])
-        u = np.einsum("k,fkd->fd", wt, V[:, idx])
-        Wp, okp = air[:, sel], ok[:, sel].astype(float)[..., None]
-        ext = _cluster_field(external, wt, idx, F)
-        ext0 = ext if external_base is SAME_FIELD else _cluster_field(external_base, wt, idx, F)
-        bx = np.stack([wt @ predicted[j][0][sel] for j in range(1, F)])
-        bv = np.stack([wt @ predicted[j][1][sel] for j in range(1, F)])
-        lo = hi = None
-        if lo_box is not None:
-            off = X[0, idx] - c[0]
-            lo, hi = lo_box - off.min(axis=0), hi_box - off.max(axis=0)
-
-        def model(c0, u0, ext=ext):
-            cc, uu = c0.copy(), u0.copy()
-            for _ in range(p.substeps):
-                slip = Wp - uu[:, None, :]
-                drag = (k * np.linalg.norm(slip, axis=2, keepdims=True) * slip * okp).mean(axis=1)
-                uu = uu + dts * (g + ext + drag)
-                cc = cc + dts * uu
-                if lo is not None:
-                    below, above = cc < lo, cc > hi
-                    cc = np.clip(cc, lo, hi)
-                    uu = np.where((below & (uu < 0)) | (above & (uu > 0)), 0.0, uu)
-            return cc, uu
-
-        m0x, m0v = model(c[:-1], u[:-1], ext0)
-        fix_c, fix_u = _fixed_frames(hard, o, F)
-        fix_c[0] = fix_u[0] = True  # frame 0 has no transition into it: the start state stays
-        ci, ui = np.flatnonzero(~fix_c), np.flatnonzero(~fix_u)
-        if ci.size + ui.size == 0:
-            continue
-        sx, sv, st = np.sqrt(P * weights["E_x"]), np.sqrt(P * weights["E_v"]), np.sqrt(P * weights["E_c"] * c32)
-        if spatial is not None:
-            ss = np.sqrt(weights["E_c"] * c31 * spatial[0][o])[:, None]
-            ubar = spatial[1][o]
-        else:
-            ss, ubar = np.zeros((F, 1)), np.zeros((F, 3))
-
-        def unpack(z, ci=ci, ui=ui, c=c, u=u):
-            cc, uu = c.copy(), u.copy()
-            cc[ci] = z[:3 * ci.size].reshape(-1, 3)
-            uu[ui] = z[3 * ci.size:].reshape(-1, 3)
-            return cc, uu
-
-        def residual(z, unpack=unpack, model=model, bx=bx, bv=bv, m0x=m0x, m0v=m0v, sx=sx, sv=sv, st=st,
-                     ss=ss, ubar=ubar):
-            cc, uu = unpack(z)
-            mx, mv = model(cc[:-1], uu[:-1])
-            rx = bx + mx - m0x - cc[1:]
-            rv = bv + mv - m0v - uu[1:]
-            rt = np.where(has_t[:, None], uu - T @ uu, 0.0)
-            return np.concatenate([sx * rx.ravel(), sv * rv.ravel(), st * rt.ravel(), (ss * (uu - ubar)).ravel()])
-
-        S = _sparsity(F, ci, ui, T)
-        z0 = np.concatenate([c[ci].ravel(), u[ui].ravel()])
-        r0 = residual(z0)
+    for o, idx, ch in object_chains(problem, X, V, predicted, external, weights, c32, w, hard, spatial, c31,
+                                    external_base):
+        z0 = ch.z0()
+        r0 = ch.residual(z0)
+        ci, ui = ch.ci, ch.ui
         d = np.concatenate([np.full(3 * ci.size, trust_x), np.full(3 * ui.size, trust_v)])
         clo, chi, ulo, uhi = _ball_boxes(project, o, F)
         lb = np.maximum(z0 - d, np.concatenate([clo[ci].ravel(), ulo[ui].ravel()]))
@@ -263,14 +403,14 @@ def object_step(problem, X: np.ndarray, V: np.ndarray, predicted: dict[int, tupl
         # a bound equal to the start blocks trf (it needs a strictly feasible start): nudge
         tiny = 1e-12 * np.maximum(1.0, np.abs(z0))
         lb, ub = np.minimum(lb, z0 - tiny), np.maximum(ub, z0 + tiny)
-        sol = least_squares(residual, z0, jac_sparsity=S, bounds=(lb, ub), method="trf",
+        sol = least_squares(ch.residual, z0, jac=ch.jacobian, bounds=(lb, ub), method="trf",
                             max_nfev=max(1, int(iterations)), x_scale="jac", tr_solver="lsmr")
         before += float(r0 @ r0)
         after += float(sol.fun @ sol.fun)
-        cc, uu = unpack(sol.x)
-        moved = max(moved, float(np.max(np.abs(cc - c), initial=0.0)))
-        Xn[:, idx] += (cc - c)[:, None, :]
-        Vn[:, idx] += (uu - u)[:, None, :]
+        cc, uu = ch.unpack(sol.x)
+        moved = max(moved, float(np.max(np.abs(cc - ch.c), initial=0.0)))
+        Xn[:, idx] += (cc - ch.c)[:, None, :]
+        Vn[:, idx] += (uu - ch.u)[:, None, :]
     Xn, Vn = project.project(Xn, Vn)
     return ObjectStepResult(Xn, Vn, before, after, moved)
 
@@ -282,35 +422,4 @@ def _cluster_field(external: list[np.ndarray] | None, wt: np.ndarray, idx: np.nd
     return np.stack([wt @ external[j][idx] for j in range(1, F)])
 
 
-def _sparsity(F: int, ci: np.ndarray, ui: np.ndarray, T: sp.csr_matrix) -> sp.csr_matrix:
-    """Which unknowns each residual row reads: transition j reads frames j−1 and j; the temporal
-    row of frame j reads the frames of its window."""
-    col_c = np.full(F, -1)
-    col_c[ci] = 3 * np.arange(ci.size)
-    col_u = np.full(F, -1)
-    col_u[ui] = 3 * ci.size + 3 * np.arange(ui.size)
-    rows, cols = [], []
-
-    def dep(r0: int, frames) -> None:
-        for f in frames:
-            for base in (col_c[f], col_u[f]):
-                if base >= 0:
-                    for a in range(3):
-                        rows.extend([r0 + a] * 3)
-                        cols.extend([base, base + 1, base + 2])
-
-    for j in range(1, F):
-        dep(3 * (j - 1), (j - 1, j))
-        dep(3 * (F - 1) + 3 * (j - 1), (j - 1, j))
-    for j in range(F):
-        dep(6 * (F - 1) + 3 * j, [j, *T.indices[T.indptr[j]:T.indptr[j + 1]]])
-    for j in range(F):  # the spatial row of frame j reads its velocity only
-        if col_u[j] >= 0:
-            for a in range(3):
-                rows.append(6 * (F - 1) + 3 * F + 3 * j + a)
-                cols.append(col_u[j] + a)
-    n = 3 * (ci.size + ui.size)
-    return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(6 * (F - 1) + 6 * F, n))
-
-
-__all__ = ["ObjectStepResult", "air_velocities", "object_step", "spatial_targets"]
+__all__ = ["ObjectStepResult", "air_velocities", "object_chains", "object_step", "spatial_targets"]

@@ -33,16 +33,16 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..fields import ForceField, SpacetimeVortex
+from ..sph.neighbours import neighbour_pairs
 from .constraints import ConstraintSet
 from .objectstep import SAME_FIELD, object_step, spatial_targets
 from .predictor import SPHPredictor
 from .problem import OptimisationProblem
 from .terms import SmoothnessTerm, spatial_mean_from_pairs
 from .vortexfit import estimate_forces, fit_vortex, needed_forces
-from .windfit import WindGrid, fit_wind
+from .windfit import WindGrid, WindSystem
 
 
 @dataclass
@@ -147,8 +147,8 @@ class NeighbourOperators:
     def __getitem__(self, f: int):
         op = self._cache.get(f)
         if op is None:
-            pairs = cKDTree(self.X[f]).query_pairs(self.radius, output_type="ndarray")
-            op = spatial_mean_from_pairs(pairs, self.X.shape[1])
+            pi, pj = neighbour_pairs(self.X[f], self.radius)
+            op = spatial_mean_from_pairs(np.stack([pi, pj], axis=1), self.X.shape[1])
             self._cache[f] = op
             while len(self._cache) > self.keep:
                 self._cache.pop(next(iter(self._cache)))
@@ -544,8 +544,9 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
 
     base: dict = {}  # the object particles' predictions at the current X, V and field ({} if stale)
 
-    def objective(vs, wd):
-        o = Objective(problem, opts, external_field(vs, X, dt, wd), cache_frames=cache)
+    def objective(vs, wd, field=None):
+        """The objective under vortices vs and wind wd (``field``: their external_field at X, if known)."""
+        o = Objective(problem, opts, field if field is not None else external_field(vs, X, dt, wd), cache_frames=cache)
         o.refresh_neighbours(X, keep=cache + 4 * opts.w + 2)
         return o
 
@@ -557,8 +558,8 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         e, _, _, parts = o.window(Xs, Vs, 0, F - 1).evaluate(Xs, Vs, grad=False, keep=keep, velocities=pv)
         return e, parts, keep, pv
 
-    def fresh(vs, wd):
-        o = objective(vs, wd)
+    def fresh(vs, wd, field=None):
+        o = objective(vs, wd, field)
         e, parts, o.kept, o.predicted_v = full(o, X, V)
         return o, (_Totals(o, parts) if np.isfinite(e) else None)
 
@@ -649,24 +650,26 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             candidates = []  # (vortices, wind): the vortices with the wind fitted to the rest
             if opts.wind:   # of the needed force, and the wind alone fitted to all of it
                 vf = external_field(fitted, X, dt)
-                fit = dict(nodes=opts.wind_nodes or wind_lattice_nodes(problem), frames_per_node=opts.wind_frames_per_node,
-                           smoothness=opts.wind_smoothness)
+                system = WindSystem(X, dt, problem.scene.domain, nodes=opts.wind_nodes or wind_lattice_nodes(problem),
+                                    frames_per_node=opts.wind_frames_per_node, smoothness=opts.wind_smoothness)
                 if vf is not None:  # screened with a coarse solve, refined below if it is chosen
                     rest = needed - np.stack(vf)
                     del vf
-                    candidates.append((fitted, fit_wind(X, rest, dt, problem.scene.domain, initial=wind,
-                                                        **fit, rtol=SCREEN_RTOL)))
-                candidates.append(([], fit_wind(X, needed, dt, problem.scene.domain, initial=wind, **fit)))
+                    candidates.append((fitted, system.fit(rest, initial=wind, rtol=SCREEN_RTOL)))
+                candidates.append(([], system.fit(needed, initial=wind)))
             elif fitted:
                 candidates.append((fitted, None))
             # the candidate that fits the needed forces best (the least first-order E_v left) is the
             # one evaluated; it replaces the field only if it lowers the exact E
+            chosen = None  # the chosen candidate's field at X, kept for its objective
             if len(candidates) > 1:
-                misfits = [_misfit(needed, external_field(vs, X, dt, wd)) for vs, wd in candidates]
-                best = int(np.argmin(misfits))
+                fields = [external_field(vs, X, dt, wd) for vs, wd in candidates]
+                best = int(np.argmin([_misfit(needed, f) for f in fields]))
+                chosen = fields[best]
+                del fields
                 if best == 0:
-                    candidates[0] = (fitted, fit_wind(X, rest, dt, problem.scene.domain, initial=candidates[0][1],
-                                                      **fit))
+                    candidates[0] = (fitted, system.fit(rest, initial=candidates[0][1]))
+                    chosen = None  # refined: its field is computed again
                 candidates = [candidates[best]]
             del needed
             balls = influence.balls(k, skip=pinned)
@@ -680,7 +683,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                     # the refitted field together with the first object candidate, its predictions
                     # corrected for the field's change by the object model: one exact evaluation
                     # for both (docs/design.md); if E does not fall, the field is tried alone
-                    o_new, kept_trust = objective(vs, wd), trust["x"]
+                    o_new, kept_trust = objective(vs, wd, chosen), trust["x"]
                     joint = candidate(o_new, cs, spatial_of(o_new), external_base=obj.external)
                     if joint is None:
                         trust["x"] = kept_trust  # the refusal may be the field's: the trust region stays
@@ -691,7 +694,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                     rounds -= 1
                     record(totals.value, totals.parts, X, V)
                 else:
-                    o_new, t_new = fresh(vs, wd)
+                    o_new, t_new = fresh(vs, wd, chosen)
                     o_new.predictor.clear()
                     if t_new is not None and t_new.value < totals.value:
                         obj, totals, vortices, wind = o_new, t_new, vs, wd
@@ -701,7 +704,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                     else:
                         notes.append(f"pass {k + 1}: no refitted force field ({len(fitted)} vortices fitted) "
                                      f"lowered E; kept the previous")
-                del o_new
+                del o_new, chosen
             if rounds > 0:
                 object_stage(cs, rounds)
             for a, b in windows if opts.iterations > 0 else ():  # window sweeps are off by default

@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
+import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
@@ -71,26 +72,53 @@ def spatial_mean_operator(neighbours: list[np.ndarray], n: int) -> sp.csr_matrix
     """Row-normalised adjacency (n, n): row i averages the particles listed in neighbours[i]
     (an empty list gives a zero row: the particle has no spatial term)."""
     rows, cols, vals = [], [], []
-    for i, nb in enumerate(neighbours):
-        nb = np.asarray(nb, int)
-        nb = nb[nb != i]
-        if len(nb):
-            rows.append(np.full(len(nb), i))
-            cols.append(nb)
-            vals.append(np.full(len(nb), 1.0 / len(nb)))
+    for i, near in enumerate(neighbours):
+        near = np.asarray(near, int)
+        near = near[near != i]
+        if len(near):
+            rows.append(np.full(len(near), i))
+            cols.append(near)
+            vals.append(np.full(len(near), 1.0 / len(near)))
     if not rows:
         return sp.csr_matrix((n, n))
     return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
 
+@nb.njit(cache=True)
+def _row_normalised_csr(pi, pj, n):
+    """CSR arrays (data, indices, indptr) of the (n, n) operator whose row i averages i's partners
+    among the unordered pairs (pi, pj): both directions of every pair (columns in pair order, not sorted)."""
+    count = np.zeros(n, dtype=np.int64)
+    for k in range(pi.shape[0]):
+        count[pi[k]] += 1
+        count[pj[k]] += 1
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        indptr[i + 1] = indptr[i] + count[i]
+    indices = np.empty(indptr[n], dtype=np.int64)
+    fill = indptr[:n].copy()
+    for k in range(pi.shape[0]):
+        i, j = pi[k], pj[k]
+        indices[fill[i]] = j
+        fill[i] += 1
+        indices[fill[j]] = i
+        fill[j] += 1
+    data = np.empty(indptr[n])
+    for i in range(n):
+        a, b = indptr[i], indptr[i + 1]
+        for s in range(a, b):
+            data[s] = 1.0 / count[i]
+    return data, indices, indptr
+
+
 def spatial_mean_from_pairs(pairs: np.ndarray, n: int) -> sp.csr_matrix:
-    """``spatial_mean_operator`` from an (m, 2) array of unordered neighbour pairs (i ≠ j)."""
+    """``spatial_mean_operator`` from an (m, 2) array of unordered neighbour pairs (i ≠ j, each
+    pair once), built as CSR directly (a Numba pass: 14 ms a frame through SciPy's COO
+    conversion at paper scale, BENCHMARKS.md)."""
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    count = np.bincount(rows, minlength=n).astype(float)
-    vals = 1.0 / count[rows] if rows.size else np.zeros(0)
-    return sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+    data, indices, indptr = _row_normalised_csr(np.ascontiguousarray(pairs[:, 0]),
+                                                np.ascontiguousarray(pairs[:, 1]), int(n))
+    return sp.csr_matrix((data, indices, indptr), shape=(n, n))
 
 
 def temporal_mean_operator(frames: int, w: int) -> sp.csr_matrix:

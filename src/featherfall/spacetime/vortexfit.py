@@ -6,7 +6,10 @@ Parameters fitted: centre c (3), axis direction (2 angles), half-length L, stren
 centre in time t0, duration (FWHM of G) and core radius rc, so p1 = c − L â, p2 = c + L â.
 Positive quantities are fitted through their logarithms.  The fit is a nonlinear least
 squares problem (``scipy.optimize.least_squares``, trust-region reflective) on the
-difference between the model's acceleration and the sampled forces.
+difference between the model's acceleration and the sampled forces.  The residual and its
+exact Jacobian are computed from the packed parameters by serial Numba kernels
+(:func:`_residual_nb`, :func:`_jacobian_nb`); :func:`_model` is the same model through
+:class:`SpacetimeVortex`.
 
 The initial guess comes from the samples themselves: a vortex force is azimuthal, hence
 perpendicular to the axis, so the axis starts as the direction least present in the
@@ -20,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 from scipy.optimize import least_squares
 
@@ -86,6 +90,160 @@ def _model(theta, points, times):
     return f * np.exp(-4 * math.log(2) * s * s)[:, None]
 
 
+@nb.njit(cache=True)
+def _poles(theta):
+    """Poles p1, p2 and the axis and its derivatives in azimuth and elevation, as in _unpack."""
+    az, el = theta[3], theta[4]
+    ce, se, ca, sa = math.cos(el), math.sin(el), math.cos(az), math.sin(az)
+    a = np.array([ce * ca, se, ce * sa])
+    a_az = np.array([-ce * sa, 0.0, ce * ca])
+    a_el = np.array([-se * ca, ce, -se * sa])
+    half = math.exp(theta[5])
+    p1 = np.empty(3)
+    p2 = np.empty(3)
+    for d in range(3):
+        p1[d] = theta[d] - half * a[d]
+        p2[d] = theta[d] + half * a[d]
+    return p1, p2, a, a_az, a_el, half
+
+
+@nb.njit(cache=True)
+def _residual_nb(theta, points, times, forces):
+    """(_model(theta, points, times) - forces).ravel(), same operations as _eval_vortices."""
+    n = points.shape[0]
+    p1, p2, _, _, _, _ = _poles(theta)
+    om, t0, dur, rc = theta[6], theta[7], math.exp(theta[8]), math.exp(theta[9])
+    r0x, r0y, r0z = p2[0] - p1[0], p2[1] - p1[1], p2[2] - p1[2]
+    r0sq = r0x * r0x + r0y * r0y + r0z * r0z
+    c4 = -4 * math.log(2)
+    out = np.empty(3 * n)
+    for i in range(n):
+        fx = fy = fz = 0.0
+        r1x, r1y, r1z = points[i, 0] - p1[0], points[i, 1] - p1[1], points[i, 2] - p1[2]
+        r2x, r2y, r2z = points[i, 0] - p2[0], points[i, 1] - p2[1], points[i, 2] - p2[2]
+        n1 = math.sqrt(r1x * r1x + r1y * r1y + r1z * r1z)
+        n2 = math.sqrt(r2x * r2x + r2y * r2y + r2z * r2z)
+        cx = r1y * r2z - r1z * r2y
+        cy = r1z * r2x - r1x * r2z
+        cz = r1x * r2y - r1y * r2x
+        den = 4.0 * math.pi * (cx * cx + cy * cy + cz * cz + rc * rc * r0sq)
+        if om != 0.0 and not (den < 1e-300 or n1 < 1e-300 or n2 < 1e-300):
+            num = (r0x * r1x + r0y * r1y + r0z * r1z) / n1 - (r0x * r2x + r0y * r2y + r0z * r2z) / n2
+            s = om * num / den
+            u = (times[i] - t0) / dur
+            g = math.exp(c4 * u * u)
+            fx, fy, fz = s * cx * g, s * cy * g, s * cz * g
+        out[3 * i] = fx - forces[i, 0]
+        out[3 * i + 1] = fy - forces[i, 1]
+        out[3 * i + 2] = fz - forces[i, 2]
+    return out
+
+
+@nb.njit(cache=True)
+def _jacobian_nb(theta, points, times):
+    """Exact Jacobian (3n, 10) of _residual_nb in the packed parameters.
+
+    Per sample f = ω G s C with C = r1 × r2, s = N / D, N = r0·r1/|r1| − r0·r2/|r2|,
+    D = 4π (|C|² + rc² |r0|²), r1 = x − p1, r2 = x − p2, r0 = p2 − p1.  Derivatives are taken
+    in r1, r2, r0 and carried to the parameters through p1 = c − L â, p2 = c + L â: a move w of
+    c changes r1 and r2 by −w; a move w of L â changes r1 by +w, r2 by −w and r0 by 2w."""
+    n = points.shape[0]
+    p1, p2, a, a_az, a_el, half = _poles(theta)
+    om, t0, dur, rc = theta[6], theta[7], math.exp(theta[8]), math.exp(theta[9])
+    r0 = p2 - p1
+    r0sq = r0[0] * r0[0] + r0[1] * r0[1] + r0[2] * r0[2]
+    ln2 = math.log(2)
+    c4 = -4 * ln2
+    eight_pi = 8.0 * math.pi
+    dirs = np.empty((3, 3))  # L-moves: along â_az, â_el, â (times L below)
+    dirs[0] = a_az
+    dirs[1] = a_el
+    dirs[2] = a
+    J = np.zeros((3 * n, 10))
+    r1 = np.empty(3)
+    r2 = np.empty(3)
+    C = np.empty(3)
+    g1 = np.empty(3)
+    g2 = np.empty(3)
+    g0 = np.empty(3)
+    col = np.empty(3)
+    for i in range(n):
+        for d in range(3):
+            r1[d] = points[i, d] - p1[d]
+            r2[d] = points[i, d] - p2[d]
+        n1 = math.sqrt(r1[0] * r1[0] + r1[1] * r1[1] + r1[2] * r1[2])
+        n2 = math.sqrt(r2[0] * r2[0] + r2[1] * r2[1] + r2[2] * r2[2])
+        C[0] = r1[1] * r2[2] - r1[2] * r2[1]
+        C[1] = r1[2] * r2[0] - r1[0] * r2[2]
+        C[2] = r1[0] * r2[1] - r1[1] * r2[0]
+        csq = C[0] * C[0] + C[1] * C[1] + C[2] * C[2]
+        den = 4.0 * math.pi * (csq + rc * rc * r0sq)
+        if den < 1e-300 or n1 < 1e-300 or n2 < 1e-300:
+            continue
+        d1 = r0[0] * r1[0] + r0[1] * r1[1] + r0[2] * r1[2]
+        d2 = r0[0] * r2[0] + r0[1] * r2[1] + r0[2] * r2[2]
+        num = d1 / n1 - d2 / n2
+        s = num / den
+        q = num / (den * den)
+        u = (times[i] - t0) / dur
+        g = math.exp(c4 * u * u)
+        k = om * g
+        # gradients of s in r1 (g1), r2 (g2), r0 (g0)
+        r2xC = (r2[1] * C[2] - r2[2] * C[1], r2[2] * C[0] - r2[0] * C[2], r2[0] * C[1] - r2[1] * C[0])
+        Cxr1 = (C[1] * r1[2] - C[2] * r1[1], C[2] * r1[0] - C[0] * r1[2], C[0] * r1[1] - C[1] * r1[0])
+        for d in range(3):
+            dn1 = r0[d] / n1 - d1 * r1[d] / (n1 * n1 * n1)
+            dn2 = -r0[d] / n2 + d2 * r2[d] / (n2 * n2 * n2)
+            dn0 = r1[d] / n1 - r2[d] / n2
+            g1[d] = dn1 / den - q * eight_pi * r2xC[d]
+            g2[d] = dn2 / den - q * eight_pi * Cxr1[d]
+            g0[d] = dn0 / den - q * eight_pi * rc * rc * r0[d]
+        row = 3 * i
+        # centre: a move e_j of c moves r1 and r2 by -e_j, so C changes by e_j x r0
+        ex = (0.0, r0[2], -r0[1])  # e_j x r0 for j = 0, 1, 2, by component
+        ey = (-r0[2], 0.0, r0[0])
+        ez = (r0[1], -r0[0], 0.0)
+        for j in range(3):
+            gj = g1[j] + g2[j]
+            J[row, j] = k * (s * ex[j] - C[0] * gj)
+            J[row + 1, j] = k * (s * ey[j] - C[1] * gj)
+            J[row + 2, j] = k * (s * ez[j] - C[2] * gj)
+        # azimuth, elevation, log half-length: w = L * dir moves r1 by +w, r2 by -w, r0 by 2w;
+        # C changes by w x r2 - r1 x w = w x (r1 + r2)
+        for m in range(3):
+            for d in range(3):
+                col[d] = half * dirs[m, d]
+            gw = 0.0
+            for d in range(3):
+                gw += (g1[d] - g2[d] + 2.0 * g0[d]) * col[d]
+            sx = r1[0] + r2[0]
+            sy = r1[1] + r2[1]
+            sz = r1[2] + r2[2]
+            wx = col[1] * sz - col[2] * sy
+            wy = col[2] * sx - col[0] * sz
+            wz = col[0] * sy - col[1] * sx
+            J[row, 3 + m] = k * (C[0] * gw + s * wx)
+            J[row + 1, 3 + m] = k * (C[1] * gw + s * wy)
+            J[row + 2, 3 + m] = k * (C[2] * gw + s * wz)
+        # strength, centre in time, log duration, log core radius
+        dg_t0 = g * 8.0 * ln2 * u / dur
+        dg_ld = g * 8.0 * ln2 * u * u
+        ds_lrc = -q * eight_pi * rc * rc * r0sq
+        for d in range(3):
+            J[row + d, 6] = g * s * C[d]
+            J[row + d, 7] = om * dg_t0 * s * C[d]
+            J[row + d, 8] = om * dg_ld * s * C[d]
+            J[row + d, 9] = k * ds_lrc * C[d]
+    return J
+
+
+def _check(theta):
+    """Raise the ValueError that _unpack raises for a vortex with coinciding poles or no duration
+    (only reachable in an unbounded fit); cheap for every other theta."""
+    if theta[5] < -20.0 or not math.exp(theta[8]) > 0:
+        _unpack(theta)
+
+
 def fit_bounds(points: np.ndarray, times: np.ndarray, forces: np.ndarray, domain,
                min_core: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Box bounds on the packed parameters that keep a fitted vortex physical and local to the
@@ -106,6 +264,20 @@ def fit_bounds(points: np.ndarray, times: np.ndarray, forces: np.ndarray, domain
     return lower, upper
 
 
+def _start_and_bounds(points, times, forces, init, domain, min_core):
+    """fit_vortex's starting point (packed) and bounds (``(-inf, inf)`` without a domain)."""
+    start = _pack(init if init is not None else initial_guess(points, times, forces))
+    bounds = (-np.inf, np.inf)
+    if domain is not None:
+        lower, upper = fit_bounds(points, times, forces, domain, min_core)
+        start[4] = math.asin(math.sin(start[4]))  # elevation into [-pi/2, pi/2]
+        width = upper - lower
+        inner = np.where(np.isfinite(width), 1e-9 * np.maximum(width, 1.0), 0.0)
+        start = np.clip(start, lower + inner, upper - inner)
+        bounds = (lower, upper)
+    return start, bounds
+
+
 def fit_vortex(points: np.ndarray, times: np.ndarray, forces: np.ndarray,
                init: SpacetimeVortex | None = None, max_nfev: int = 400, domain=None,
                min_core: float = 0.1) -> VortexFit:
@@ -123,20 +295,20 @@ def fit_vortex(points: np.ndarray, times: np.ndarray, forces: np.ndarray,
         raise ValueError("fit_vortex: points and forces must be (n, 3) and times (n,)")
     if len(points) < 4:
         raise ValueError(f"fit_vortex: need at least 4 samples, got {len(points)}")
-    start = _pack(init if init is not None else initial_guess(points, times, forces))
-    bounds = (-np.inf, np.inf)
-    if domain is not None:
-        lower, upper = fit_bounds(points, times, forces, domain, min_core)
-        start[4] = math.asin(math.sin(start[4]))  # elevation into [-pi/2, pi/2]
-        width = upper - lower
-        inner = np.where(np.isfinite(width), 1e-9 * np.maximum(width, 1.0), 0.0)
-        start = np.clip(start, lower + inner, upper - inner)
-        bounds = (lower, upper)
+    start, bounds = _start_and_bounds(points, times, forces, init, domain, min_core)
+    points = np.ascontiguousarray(points)
+    forces = np.ascontiguousarray(forces)
+    times = np.ascontiguousarray(times)
 
     def residual(theta):
-        return (_model(theta, points, times) - forces).ravel()
+        _check(theta)
+        return _residual_nb(theta, points, times, forces)
 
-    res = least_squares(residual, start, method="trf", max_nfev=max_nfev, x_scale="jac", bounds=bounds)
+    def jacobian(theta):
+        return _jacobian_nb(theta, points, times)
+
+    res = least_squares(residual, start, jac=jacobian, method="trf", max_nfev=max_nfev, x_scale="jac",
+                        bounds=bounds)
     rms = float(np.sqrt(np.mean(res.fun ** 2) * 3))
     rms_f = float(np.sqrt(np.mean(np.sum(forces ** 2, axis=1))))
     return VortexFit(_unpack(res.x), rms, rms_f, int(res.nfev), bool(res.success))

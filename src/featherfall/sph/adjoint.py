@@ -62,7 +62,8 @@ from .forces import _drag_pairs, accelerations, density, has_drag, xsph_correcti
 from .kernels import grad_factor, w_scalar
 from .model import SPHParams
 from .neighbours import neighbour_pairs
-from .step import _check, _rigid_mean, _walls, mirror_ghosts
+from .step import (_augment_arrays, _check, _drift, _ghost_velocities, _kick, _mirror_ghosts_reference,
+                   _walls, _wall_images)
 
 _C1 = 105.0 / (16.0 * math.pi)
 
@@ -338,12 +339,22 @@ def _scatter_add(out, idx, vals):
 def wall_ghosts(x, p: SPHParams):
     """The mirror particles the forward step creates at ``x`` (``p.box`` set), as the linear
     map held fixed by the adjoint: ``(src (g,) int64, flip (g,3), b (g,3))`` with ghost
-    positions ``x[src] * flip + b`` (bitwise equal to :func:`featherfall.sph.step.mirror_ghosts`)
-    and ghost velocities ``v[src] * flip``. ``None`` in open space."""
+    positions ``x[src] * flip + b`` (bitwise equal to :func:`featherfall.sph.step.mirror_ghosts`,
+    in its order) and ghost velocities ``v[src] * flip``. ``None`` in open space."""
+    if p.box is None:
+        return None
+    src, flip, b, _ = _wall_images(x, p.box, p.support)
+    return src, flip, b
+
+
+def _wall_ghosts_reference(x, p: SPHParams):
+    """NumPy reference of :func:`wall_ghosts` (the same outputs, bit for bit), kept for the
+    tests and benchmarks/sph_substep.py: the wall of each flipped axis is recovered from
+    ``xg + x_s``."""
     if p.box is None:
         return None
     x = np.ascontiguousarray(x, dtype=np.float64)
-    xg, src, flip = mirror_ghosts(x, p.box, p.support)
+    xg, src, flip = _mirror_ghosts_reference(x, p.box, p.support)
     lo2 = 2.0 * np.asarray(p.box[0], dtype=np.float64)
     hi2 = 2.0 * np.asarray(p.box[1], dtype=np.float64)
     # on a flipped axis xg = 2 w - x_s; recover which wall w from xg + x_s (rounding only)
@@ -377,7 +388,16 @@ def _ghosts_arg(x, p, ghosts):
 
 
 def _augment(x, v, m, kind, ghosts):
-    """Real particles followed by their mirror images (the forward step's ordering)."""
+    """Real particles followed by their mirror images (the forward step's ordering):
+    ``(X, V, M, K)``, bit for bit :func:`_augment_reference`."""
+    if ghosts is None:
+        return x, v, m, kind
+    src, flip, b = ghosts
+    return _augment_arrays(x, v, m, kind, src, flip, b)
+
+
+def _augment_reference(x, v, m, kind, ghosts):
+    """NumPy reference of :func:`_augment`."""
     if ghosts is None:
         return x, v, m, kind
     src, flip, b = ghosts
@@ -406,9 +426,11 @@ def step_pairs(x, v, m, kind, p: SPHParams, dt, pairs=None, external=None, ghost
     return _forward(x, v, m, kind, p, float(dt), _pairs(X, x.shape[0], p, pairs), external, ghosts)[:2]
 
 
-def _forward(x, v, m, kind, p, dt, pairs, external, ghosts, keep=False):
+def _forward(x, v, m, kind, p, dt, pairs, external, ghosts, keep=False, aug=None):
+    """One substep on fixed pair and ghost lists; ``aug``: ``_augment(x, v, m, kind, ghosts)``
+    if the caller has it already."""
     n = x.shape[0]
-    X, V, M, K = _augment(x, v, m, kind, ghosts)
+    X, V, M, K = _augment(x, v, m, kind, ghosts) if aug is None else aug
     rho = density(X, M, pairs, p.h, kind=K)
     ext = external
     if ghosts is not None:
@@ -419,13 +441,14 @@ def _forward(x, v, m, kind, p, dt, pairs, external, ghosts, keep=False):
             ext = np.zeros((X.shape[0], 3))
             ext[:n] = external
     a = accelerations(X, V, M, rho, pairs, p, external=ext, kind=K)[:n]
-    v1 = _rigid_mean(v + dt * a, m, kind)
-    V1 = v1 if ghosts is None else np.concatenate([v1, v1[src] * flip])
+    v1 = _kick(v, a, dt, m, kind)                   # _rigid_mean(v + dt a)
+    V1 = v1 if ghosts is None else _ghost_velocities(v1, src, flip)
     dv = xsph_correction(X, V1, M, rho, pairs, p, kind=K)[:n]
-    x1 = x + dt * _rigid_mean(v1 + dv, m, kind)
+    x1 = _drift(x, v1, dv, dt, m, kind)             # x + dt _rigid_mean(v1 + dv)
     x1w, v1w = x1, v1
     if p.box is not None:
-        x1w, v1w = _walls(x1.copy(), v1.copy(), kind, p.box)
+        # in place unless the pre-fix-up state is kept for the reverse pass
+        x1w, v1w = _walls(x1.copy(), v1.copy(), kind, p.box) if keep else _walls(x1, v1, kind, p.box)
     if keep:
         return x1w, v1w, (X, V, V1, M, K, rho, x1, v1)
     return x1w, v1w
@@ -577,10 +600,10 @@ def frame_trajectory(x, v, m, kind, p: SPHParams, external=None):
     states = []
     for _ in range(p.substeps):
         ghosts = wall_ghosts(x, p)
-        X = _augment(x, v, m, kind, ghosts)[0]
-        pairs = neighbour_pairs(X, p.support, n_query=n)
+        aug = _augment(x, v, m, kind, ghosts)
+        pairs = neighbour_pairs(aug[0], p.support, n_query=n)
         states.append((x, v, pairs, ghosts))
-        x, v = _forward(x, v, m, kind, p, dt, pairs, external, ghosts)
+        x, v = _forward(x, v, m, kind, p, dt, pairs, external, ghosts, aug=aug)
     return x, v, states
 
 

@@ -5,8 +5,14 @@ Which pairs interact: a pair interacts when at least one of its particles is
 gas (``kind == 0``). Object-object pairs never interact: different objects do
 not touch directly (paper section 2), and pairs inside one object are held by
 the rigid projection instead. Every sum loops once over the pair list and
-adds the ``i`` and ``j`` contributions together (serial, atomic-free); forces
-are equal and opposite, so internal forces conserve linear momentum.
+adds the ``i`` and ``j`` contributions together; forces are equal and opposite,
+so internal forces conserve linear momentum. The pair list is split into a
+fixed number ``_CHUNKS`` of contiguous blocks summed in parallel (Numba
+``prange``), each into its own ``(n,)`` or ``(n, 3)`` buffer, and the buffers
+are added in block order: atomic-free, and the result does not depend on the
+thread count. It differs from one serial pass (``_density_serial``,
+``_accel_serial``, ``_xsph_serial``, kept as references) only by the order
+of the additions. The drag kernel stays serial (a small share of the time).
 
 Object drag (``SPHParams.drag``): each object particle ``i`` with coefficient
 ``k_d > 0`` feels the quadratic drag ``k_d |w_i| w_i`` of its slip
@@ -22,10 +28,16 @@ drag and scatters the reactions.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .kernels import grad_factor, w_scalar, _check_h
 from .model import SPHParams
+
+
+#: Blocks the pair list is split into for the parallel sums (so at most this many threads
+#: work on one sum). Fixed, so the summation order (and hence every result, bit for bit)
+#: does not depend on the number of threads.
+_CHUNKS = 2
 
 
 @njit(cache=True, inline="always")
@@ -33,14 +45,31 @@ def _interacts(ki, kj):
     return ki == 0 or kj == 0
 
 
+@njit(cache=True, inline="always")
+def _block(c, npairs):
+    """Pairs ``k0..k1-1`` of block ``c`` of ``_CHUNKS``."""
+    return c * npairs // _CHUNKS, (c + 1) * npairs // _CHUNKS
+
+
 @njit(cache=True)
-def _density(x, m, kind, pi, pj, h):
-    n = x.shape[0]
-    w0 = w_scalar(0.0, h)
-    rho = np.empty(n)
+def _sum_blocks(part):
+    """``sum_c part[c]`` of a ``(_CHUNKS, n, 3)`` buffer, in block order (serial: one
+    pass over ``_CHUNKS * n * 3`` numbers, cheaper than another parallel region)."""
+    n = part.shape[1]
+    out = np.empty((n, 3))
     for i in range(n):
-        rho[i] = m[i] * w0
-    for k in range(pi.shape[0]):
+        for d in range(3):
+            s = 0.0
+            for c in range(_CHUNKS):
+                s += part[c, i, d]
+            out[i, d] = s
+    return out
+
+
+@njit(cache=True, inline="always")
+def _density_pairs(x, m, kind, pi, pj, h, k0, k1, rho):
+    """Add the pair terms of pairs ``k0..k1-1`` to ``rho``."""
+    for k in range(k0, k1):
         i = pi[k]
         j = pj[k]
         if not _interacts(kind[i], kind[j]):
@@ -51,18 +80,45 @@ def _density(x, m, kind, pi, pj, h):
         w = w_scalar(np.sqrt(d0 * d0 + d1 * d1 + d2 * d2), h)
         rho[i] += m[j] * w
         rho[j] += m[i] * w
-    return rho
 
 
 @njit(cache=True)
-def _accel(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta):
+def _density_serial(x, m, kind, pi, pj, h):
+    """Summation density, one serial pass over the pairs (reference of :func:`_density`)."""
     n = x.shape[0]
-    a = np.zeros((n, 3))
-    pr = np.empty(n)  # P / rho^2
+    w0 = w_scalar(0.0, h)
+    rho = np.empty(n)
     for i in range(n):
-        pr[i] = p0 * ((rho[i] / rho0) ** gamma - 1.0) / (rho[i] * rho[i])
+        rho[i] = m[i] * w0
+    _density_pairs(x, m, kind, pi, pj, h, 0, pi.shape[0], rho)
+    return rho
+
+
+@njit(parallel=True, cache=True)
+def _density(x, m, kind, pi, pj, h):
+    """Summation density; the ``_CHUNKS`` pair blocks in parallel, one buffer each."""
+    n = x.shape[0]
+    npairs = pi.shape[0]
+    part = np.empty((_CHUNKS, n))
+    for c in prange(_CHUNKS):
+        part[c] = 0.0
+        k0, k1 = _block(c, npairs)
+        _density_pairs(x, m, kind, pi, pj, h, k0, k1, part[c])
+    w0 = w_scalar(0.0, h)
+    rho = np.empty(n)
+    for i in range(n):
+        s = m[i] * w0
+        for c in range(_CHUNKS):
+            s += part[c, i]
+        rho[i] = s
+    return rho
+
+
+@njit(cache=True, inline="always")
+def _accel_pairs(x, v, m, rho, pr, kind, pi, pj, h, c0, alpha, beta, k0, k1, a):
+    """Add the Eq. 9 pair terms of pairs ``k0..k1-1`` to ``a``; ``pr = P / rho^2``."""
     eta2 = 0.01 * h * h
-    for k in range(pi.shape[0]):
+    for k in range(k0, k1):
         i = pi[k]
         j = pj[k]
         if not _interacts(kind[i], kind[j]):
@@ -86,7 +142,34 @@ def _accel(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta):
         a[j, 0] += m[i] * s * d0
         a[j, 1] += m[i] * s * d1
         a[j, 2] += m[i] * s * d2
+
+
+@njit(cache=True)
+def _accel_serial(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta):
+    """Eq. 9 pair accelerations, one serial pass (reference of :func:`_accel`)."""
+    n = x.shape[0]
+    a = np.zeros((n, 3))
+    pr = np.empty(n)  # P / rho^2
+    for i in range(n):
+        pr[i] = p0 * ((rho[i] / rho0) ** gamma - 1.0) / (rho[i] * rho[i])
+    _accel_pairs(x, v, m, rho, pr, kind, pi, pj, h, c0, alpha, beta, 0, pi.shape[0], a)
     return a
+
+
+@njit(parallel=True, cache=True)
+def _accel(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta):
+    """Eq. 9 pair accelerations; the ``_CHUNKS`` pair blocks in parallel, one buffer each."""
+    n = x.shape[0]
+    npairs = pi.shape[0]
+    pr = np.empty(n)  # P / rho^2
+    for i in range(n):
+        pr[i] = p0 * ((rho[i] / rho0) ** gamma - 1.0) / (rho[i] * rho[i])
+    part = np.empty((_CHUNKS, n, 3))
+    for c in prange(_CHUNKS):
+        part[c] = 0.0
+        k0, k1 = _block(c, npairs)
+        _accel_pairs(x, v, m, rho, pr, kind, pi, pj, h, c0, alpha, beta, k0, k1, part[c])
+    return _sum_blocks(part)
 
 
 @njit(cache=True)
@@ -170,11 +253,10 @@ def has_drag(p: SPHParams, kind) -> bool:
     return bool(np.any(kd[np.asarray(kind, dtype=np.int64)] > 0.0))
 
 
-@njit(cache=True)
-def _xsph(x, v, m, rho, kind, pi, pj, h, eps, gas_only):
-    n = x.shape[0]
-    dv = np.zeros((n, 3))
-    for k in range(pi.shape[0]):
+@njit(cache=True, inline="always")
+def _xsph_pairs(x, v, m, rho, kind, pi, pj, h, eps, gas_only, k0, k1, dv):
+    """Add the Eq. 10 pair terms of pairs ``k0..k1-1`` to ``dv``."""
+    for k in range(k0, k1):
         i = pi[k]
         j = pj[k]
         if not _interacts(kind[i], kind[j]):
@@ -192,7 +274,38 @@ def _xsph(x, v, m, rho, kind, pi, pj, h, eps, gas_only):
             vji = v[j, c] - v[i, c]
             dv[i, c] += m[j] * s * vji
             dv[j, c] -= m[i] * s * vji
+
+
+@njit(cache=True)
+def _xsph_serial(x, v, m, rho, kind, pi, pj, h, eps, gas_only):
+    """XSPH correction, one serial pass (reference of :func:`_xsph`)."""
+    dv = np.zeros((x.shape[0], 3))
+    _xsph_pairs(x, v, m, rho, kind, pi, pj, h, eps, gas_only, 0, pi.shape[0], dv)
     return dv
+
+
+@njit(parallel=True, cache=True)
+def _xsph(x, v, m, rho, kind, pi, pj, h, eps, gas_only):
+    """XSPH correction; the ``_CHUNKS`` pair blocks in parallel, one buffer each."""
+    n = x.shape[0]
+    npairs = pi.shape[0]
+    part = np.empty((_CHUNKS, n, 3))
+    for c in prange(_CHUNKS):
+        part[c] = 0.0
+        k0, k1 = _block(c, npairs)
+        _xsph_pairs(x, v, m, rho, kind, pi, pj, h, eps, gas_only, k0, k1, part[c])
+    return _sum_blocks(part)
+
+
+@njit(cache=True)
+def _indices_within(pi, pj, n):
+    """Whether every pair index lies in 0..n−1 (one pass over both arrays)."""
+    lo = 0
+    hi = n - 1
+    for k in range(pi.shape[0]):  # branch-free extremes (vectorised), compared once at the end
+        lo = min(lo, pi[k], pj[k])
+        hi = max(hi, pi[k], pj[k])
+    return lo >= 0 and hi <= n - 1
 
 
 def _pairs_kind(x, pairs, kind):
@@ -208,7 +321,7 @@ def _pairs_kind(x, pairs, kind):
     pj = np.ascontiguousarray(pj, dtype=np.int64)
     if pi.shape != pj.shape or pi.ndim != 1:
         raise ValueError(f"pairs i and j must be 1-D and equally long, got {pi.shape} and {pj.shape}")
-    if pi.size and (min(pi.min(), pj.min()) < 0 or max(pi.max(), pj.max()) >= n):
+    if not _indices_within(pi, pj, n):
         raise ValueError(f"pair indices must lie in 0..{n - 1}")
     if kind is None:
         kind = np.zeros(n, dtype=np.int8)

@@ -39,6 +39,12 @@ images, so a gas at rest in the box stays at rest. After the drift, a gas
 particle that crossed a wall is reflected back with its normal velocity
 negated; an object cluster that crossed a wall is shifted back as a whole
 and loses its outward velocity component (objects land on the floor).
+
+Implementation: the per-particle helpers of this forward path (ghost list, augmented
+arrays, rigid averaging fused with the kick and the drift, wall fix-up) are serial
+Numba loops; the NumPy versions they replace are kept as ``*_reference`` and give the
+same values bit for bit (tests/test_sph_fast.py). Serial, since each is a few tens of
+microseconds and a parallel region gains nothing measurable at this size.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+from numba import njit
 
 from .forces import accelerations, density, xsph_correction
 from .model import SPHParams, validate_state
@@ -54,8 +61,9 @@ from .neighbours import neighbour_pairs
 _COMBOS = [c for c in itertools.product((-1, 0, 1), repeat=3) if any(c)]
 
 
-def mirror_ghosts(x, box, reach):
-    """Mirror images of particles near the walls of ``box``.
+def _mirror_ghosts_reference(x, box, reach):
+    """NumPy reference of :func:`mirror_ghosts` (same outputs, bit for bit): mirror images
+    of particles near the walls of ``box``.
 
     Parameters
     ----------
@@ -99,8 +107,176 @@ def mirror_ghosts(x, box, reach):
     return np.concatenate(xs), np.concatenate(srcs), np.concatenate(flips)
 
 
-def _rigid_mean(val, m, kind):
-    """Replace rows of object particles by their cluster's mass-weighted mean."""
+@njit(cache=True)
+def _ghost_list(x, lo, hi, reach):
+    """Mirror images of :func:`mirror_ghosts` in its order: for each wall combination of
+    ``_COMBOS`` (``itertools.product((-1, 0, 1), repeat=3)`` without ``(0, 0, 0)``, index
+    ``9 (s0 + 1) + 3 (s1 + 1) + s2 + 1`` skipping 13) the particles near all its walls, by
+    ascending index. Returns ``(src (g,), flip (g,3), b (g,3), xg (g,3))`` with
+    ``xg = 2 w - x_src`` on the flipped axes (``b = 2 w`` there, 0 elsewhere)."""
+    n = x.shape[0]
+    near = np.zeros((n, 3), dtype=np.int8)  # bit 0: near lo, bit 1: near hi
+    count = np.zeros(27, dtype=np.int64)
+    for i in range(n):
+        m0 = 0
+        m1 = 0
+        m2 = 0
+        if (x[i, 0] - lo[0]) < reach:
+            m0 |= 1
+        if (hi[0] - x[i, 0]) < reach:
+            m0 |= 2
+        if (x[i, 1] - lo[1]) < reach:
+            m1 |= 1
+        if (hi[1] - x[i, 1]) < reach:
+            m1 |= 2
+        if (x[i, 2] - lo[2]) < reach:
+            m2 |= 1
+        if (hi[2] - x[i, 2]) < reach:
+            m2 |= 2
+        near[i, 0] = m0
+        near[i, 1] = m1
+        near[i, 2] = m2
+        if m0 == 0 and m1 == 0 and m2 == 0:
+            continue
+        for s0 in range(-1, 2):
+            if (s0 == -1 and not (m0 & 1)) or (s0 == 1 and not (m0 & 2)):
+                continue
+            for s1 in range(-1, 2):
+                if (s1 == -1 and not (m1 & 1)) or (s1 == 1 and not (m1 & 2)):
+                    continue
+                for s2 in range(-1, 2):
+                    if (s2 == -1 and not (m2 & 1)) or (s2 == 1 and not (m2 & 2)):
+                        continue
+                    c = 9 * (s0 + 1) + 3 * (s1 + 1) + s2 + 1
+                    if c != 13:
+                        count[c] += 1
+    pos = np.zeros(27, dtype=np.int64)
+    g = 0
+    for c in range(27):
+        pos[c] = g
+        if c != 13:
+            g += count[c]
+    src = np.empty(g, dtype=np.int64)
+    flip = np.empty((g, 3))
+    b = np.empty((g, 3))
+    xg = np.empty((g, 3))
+    for i in range(n):
+        m0 = near[i, 0]
+        m1 = near[i, 1]
+        m2 = near[i, 2]
+        if m0 == 0 and m1 == 0 and m2 == 0:
+            continue
+        for s0 in range(-1, 2):
+            if (s0 == -1 and not (m0 & 1)) or (s0 == 1 and not (m0 & 2)):
+                continue
+            for s1 in range(-1, 2):
+                if (s1 == -1 and not (m1 & 1)) or (s1 == 1 and not (m1 & 2)):
+                    continue
+                for s2 in range(-1, 2):
+                    if (s2 == -1 and not (m2 & 1)) or (s2 == 1 and not (m2 & 2)):
+                        continue
+                    c = 9 * (s0 + 1) + 3 * (s1 + 1) + s2 + 1
+                    if c == 13:
+                        continue
+                    k = pos[c]
+                    pos[c] = k + 1
+                    src[k] = i
+                    for a in range(3):
+                        s = s0 if a == 0 else (s1 if a == 1 else s2)
+                        if s == -1:
+                            w2 = 2.0 * lo[a]
+                            xg[k, a] = w2 - x[i, a]
+                            flip[k, a] = -1.0
+                            b[k, a] = w2
+                        elif s == 1:
+                            w2 = 2.0 * hi[a]
+                            xg[k, a] = w2 - x[i, a]
+                            flip[k, a] = -1.0
+                            b[k, a] = w2
+                        else:
+                            xg[k, a] = x[i, a]
+                            flip[k, a] = 1.0
+                            b[k, a] = 0.0
+    return src, flip, b, xg
+
+
+def _box_arrays(box):
+    return np.asarray(box[0], dtype=np.float64), np.asarray(box[1], dtype=np.float64)
+
+
+def _wall_images(x, box, reach):
+    """``(src, flip, b, xg)`` of the mirror images of ``x`` near the walls of ``box`` (the
+    order of :func:`mirror_ghosts`; ``xg = x[src] * flip + b`` bit for bit)."""
+    lo, hi = _box_arrays(box)
+    return _ghost_list(np.ascontiguousarray(x, dtype=np.float64), lo, hi, float(reach))
+
+
+def mirror_ghosts(x, box, reach):
+    """Mirror images of particles near the walls of ``box``.
+
+    Every particle within ``reach`` of one or more walls is reflected across each
+    non-empty combination of those walls (faces, then edges and corners, in the order
+    of ``itertools.product((-1, 0, 1), repeat=3)``; within one combination by ascending
+    source index).
+
+    Parameters
+    ----------
+    x : (n, 3) m; box : (lower, upper) m; reach : m, image particles within
+        this distance of a wall.
+
+    Returns
+    -------
+    xg : (g, 3) m, image positions; src : (g,) int64 source index;
+    flip : (g, 3) float64 in {-1, +1}, sign applied to the source velocity.
+    """
+    src, flip, _, xg = _wall_images(x, box, reach)
+    return xg, src, flip
+
+
+@njit(cache=True)
+def _augment_arrays(x, v, m, kind, src, flip, b):
+    """Real particles followed by their mirror images: ``X = [x; x[src] * flip + b]``,
+    ``V = [v; v[src] * flip]``, ``M = [m; m[src]]``, ``K = [kind; kind[src]]``."""
+    n = x.shape[0]
+    g = src.shape[0]
+    X = np.empty((n + g, 3))
+    V = np.empty((n + g, 3))
+    M = np.empty(n + g)
+    K = np.empty(n + g, dtype=kind.dtype)
+    for i in range(n):
+        for c in range(3):
+            X[i, c] = x[i, c]
+            V[i, c] = v[i, c]
+        M[i] = m[i]
+        K[i] = kind[i]
+    for k in range(g):
+        s = src[k]
+        for c in range(3):
+            X[n + k, c] = x[s, c] * flip[k, c] + b[k, c]
+            V[n + k, c] = v[s, c] * flip[k, c]
+        M[n + k] = m[s]
+        K[n + k] = kind[s]
+    return X, V, M, K
+
+
+@njit(cache=True)
+def _ghost_velocities(v, src, flip):
+    """``[v; v[src] * flip]``."""
+    n = v.shape[0]
+    g = src.shape[0]
+    V = np.empty((n + g, 3))
+    for i in range(n):
+        for c in range(3):
+            V[i, c] = v[i, c]
+    for k in range(g):
+        s = src[k]
+        for c in range(3):
+            V[n + k, c] = v[s, c] * flip[k, c]
+    return V
+
+
+def _rigid_mean_reference(val, m, kind):
+    """NumPy reference of :func:`_rigid_mean` (bit for bit the same values)."""
     obj = kind > 0
     if not obj.any():
         return val
@@ -114,7 +290,8 @@ def _rigid_mean(val, m, kind):
     return out
 
 
-def _walls(x, v, kind, box):
+def _walls_reference(x, v, kind, box):
+    """NumPy reference of :func:`_walls` (the same values; only the sign of a zero may differ)."""
     lo = np.asarray(box[0])
     hi = np.asarray(box[1])
     gas = kind == 0
@@ -141,6 +318,152 @@ def _walls(x, v, kind, box):
     return x, v
 
 
+@njit(cache=True)
+def _rigid_mean_inplace(u, m, kind):
+    """Rows of object particles of ``u`` (in place) set to their cluster's mass-weighted
+    mean ``sum_i m_i u_i / sum_i m_i``, both sums over ascending ``i`` (as ``np.bincount``)."""
+    n = u.shape[0]
+    mass = np.zeros(128)
+    mom = np.zeros((128, 3))
+    obj = False
+    for i in range(n):
+        k = kind[i]
+        if k > 0:
+            obj = True
+            mi = m[i]
+            mass[k] += mi
+            mom[k, 0] += mi * u[i, 0]
+            mom[k, 1] += mi * u[i, 1]
+            mom[k, 2] += mi * u[i, 2]
+    if not obj:
+        return
+    for k in range(1, 128):
+        d = mass[k] if mass[k] > 0 else 1.0
+        mom[k, 0] /= d
+        mom[k, 1] /= d
+        mom[k, 2] /= d
+    for i in range(n):
+        k = kind[i]
+        if k > 0:
+            u[i, 0] = mom[k, 0]
+            u[i, 1] = mom[k, 1]
+            u[i, 2] = mom[k, 2]
+
+
+@njit(cache=True)
+def _rigid_mean_copy(val, m, kind):
+    out = np.empty((val.shape[0], 3))
+    out[:, :] = val
+    _rigid_mean_inplace(out, m, kind)
+    return out
+
+
+def _rigid_mean(val, m, kind):
+    """Replace rows of object particles by their cluster's mass-weighted mean (a new
+    ``(n, 3)`` array; bit for bit :func:`_rigid_mean_reference`)."""
+    return _rigid_mean_copy(val, m, kind)
+
+
+@njit(cache=True)
+def _kick(v, a, dt, m, kind):
+    """``_rigid_mean(v + dt * a, m, kind)`` in one pass (bit for bit)."""
+    n = v.shape[0]
+    out = np.empty((n, 3))
+    for i in range(n):
+        for c in range(3):
+            out[i, c] = v[i, c] + dt * a[i, c]
+    _rigid_mean_inplace(out, m, kind)
+    return out
+
+
+@njit(cache=True)
+def _drift(x, v1, dv, dt, m, kind):
+    """``x + dt * _rigid_mean(v1 + dv, m, kind)`` in one pass (bit for bit)."""
+    n = x.shape[0]
+    u = np.empty((n, 3))
+    for i in range(n):
+        for c in range(3):
+            u[i, c] = v1[i, c] + dv[i, c]
+    _rigid_mean_inplace(u, m, kind)
+    for i in range(n):
+        for c in range(3):
+            u[i, c] = x[i, c] + dt * u[i, c]
+    return u
+
+
+@njit(cache=True)
+def _walls_kernel(x, v, kind, lo, hi):
+    """In-place post-drift wall fix-up of :func:`_walls`."""
+    n = x.shape[0]
+    cmin = np.full((128, 3), np.inf)
+    cmax = np.full((128, 3), -np.inf)
+    present = np.zeros(128, dtype=np.bool_)
+    for i in range(n):
+        k = kind[i]
+        if k == 0:
+            for a in range(3):
+                xa = x[i, a]
+                # reflect below, then (on the reflected coordinate) above, then clip
+                if xa < lo[a]:
+                    xa = 2 * lo[a] - xa
+                    v[i, a] = abs(v[i, a])
+                if xa > hi[a]:
+                    xa = 2 * hi[a] - xa
+                    v[i, a] = -abs(v[i, a])
+                if xa < lo[a]:
+                    xa = lo[a]
+                elif xa > hi[a]:
+                    xa = hi[a]
+                x[i, a] = xa
+        else:
+            present[k] = True
+            for a in range(3):
+                xa = x[i, a]
+                if xa < cmin[k, a]:
+                    cmin[k, a] = xa
+                if xa > cmax[k, a]:
+                    cmax[k, a] = xa
+    shift = np.zeros((128, 3))
+    moved = np.zeros(128, dtype=np.bool_)
+    anymoved = False
+    for k in range(1, 128):
+        if not present[k]:
+            continue
+        for a in range(3):
+            dl = lo[a] - cmin[k, a]
+            dh = cmax[k, a] - hi[a]
+            sh = (dl if dl > 0.0 else 0.0) - (dh if dh > 0.0 else 0.0)
+            shift[k, a] = sh
+            if sh != 0.0:
+                moved[k] = True
+                anymoved = True
+    if not anymoved:
+        return
+    for i in range(n):
+        k = kind[i]
+        if k > 0 and moved[k]:
+            for a in range(3):
+                sh = shift[k, a]
+                x[i, a] += sh
+                va = v[i, a]
+                if (sh > 0.0 and va < 0.0) or (sh < 0.0 and va > 0.0):
+                    v[i, a] = 0.0
+
+
+def _walls(x, v, kind, box):
+    """Post-drift wall fix-up, in place on ``x`` and ``v`` (returned): a gas particle
+    outside the box is reflected back across the wall (``v`` normal component made
+    inward), then clipped into the box; an object cluster reaching outside is shifted
+    back as a whole, its particles' outward velocity components zeroed. Same values as
+    :func:`_walls_reference` (the branch taken is what ``adjoint._walls_vjp`` replays)."""
+    lo, hi = _box_arrays(box)
+    if (x.dtype == np.float64 and v.dtype == np.float64 and x.flags.c_contiguous and v.flags.c_contiguous
+            and x.flags.writeable and v.flags.writeable):
+        _walls_kernel(x, v, kind, lo, hi)
+        return x, v
+    return _walls_reference(x, v, kind, box)
+
+
 def _backend_numba():
     return neighbour_pairs, density, accelerations, xsph_correction
 
@@ -152,11 +475,8 @@ def substep(x, v, m, kind, p: SPHParams, dt, external=None, backend=None):
     pairs_fn, dens_fn, acc_fn, xsph_fn = backend or _backend_numba()
     n = x.shape[0]
     if p.box is not None:
-        xg, src, flip = mirror_ghosts(x, p.box, p.support)
-        X = np.concatenate([x, xg])
-        V = np.concatenate([v, v[src] * flip])
-        M = np.concatenate([m, m[src]])
-        K = np.concatenate([kind, kind[src]])
+        src, flip, b, _ = _wall_images(x, p.box, p.support)
+        X, V, M, K = _augment_arrays(x, v, m, kind, src, flip, b)
     else:
         src = flip = None
         X, V, M, K = x, v, m, kind
@@ -171,11 +491,10 @@ def substep(x, v, m, kind, p: SPHParams, dt, external=None, backend=None):
         ext = np.zeros((X.shape[0], 3))
         ext[:n] = external
     a = acc_fn(X, V, M, rho, pairs, p, external=ext, kind=K)[:n]
-    v1 = _rigid_mean(v + dt * a, m, kind)
-    V1 = v1 if src is None else np.concatenate([v1, v1[src] * flip])
+    v1 = _kick(v, a, dt, m, kind)                  # _rigid_mean(v + dt a)
+    V1 = v1 if src is None else _ghost_velocities(v1, src, flip)
     dv = xsph_fn(X, V1, M, rho, pairs, p, kind=K)[:n]
-    u = _rigid_mean(v1 + dv, m, kind)
-    x1 = x + dt * u
+    x1 = _drift(x, v1, dv, dt, m, kind)            # x + dt _rigid_mean(v1 + dv)
     if p.box is not None:
         x1, v1 = _walls(x1, v1, kind, p.box)
     return x1, v1
