@@ -490,3 +490,162 @@ def test_pair_indices_outside_the_particles_are_refused(bad):
     pairs = (np.array([0, 1]), np.array([1, bad]))
     with pytest.raises(ValueError, match="pair indices"):
         density(x, np.ones(4), pairs, 0.2)
+
+
+# ---- the parallel (blocked) backward pair kernels of featherfall.sph.adjoint against their
+# serial references (A._*_bwd_serial)
+
+def _bwd_inputs(x, v, m, kind, p, pi, pj, seed):
+    """Densities of the full neighbour list, random cotangents and random starting
+    accumulators (the kernels add to them)."""
+    rng = np.random.default_rng(seed)
+    n = x.shape[0]
+    rho = F._density_serial(x, m, kind, *neighbour_pairs(x, p.support), p.h)
+    cot = dict(gdv=rng.normal(size=(n, 3)), ga=rng.normal(size=(n, 3)), grho_in=rng.normal(size=n))
+    start = (rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.normal(size=n))
+    return rho, cot, start
+
+
+def _run_bwd(name, fn, x, v, m, kind, pi, pj, p, rho, cot, start, gas_only=False):
+    """Call backward kernel ``name`` (``fn``: parallel or serial) on copies of ``start``;
+    returns the outputs it adds to."""
+    gx, gv, gr = (a.copy() for a in start)
+    acc = (p.h, p.rho0, p.p0, p.gamma, p.c0, p.alpha, p.beta)
+    if name == "xsph":
+        fn(x, v, m, rho, kind, pi, pj, p.h, 0.5, gas_only, cot["gdv"], gx, gv, gr)
+        return gx, gv, gr
+    if name == "accel":
+        fn(x, v, m, rho, kind, pi, pj, *acc, cot["ga"], gx, gv, gr)
+        return gx, gv, gr
+    if name == "drag":
+        fn(x, v, m, kind, pi, pj, p.h, p.drag_by_kind(), cot["ga"], gx, gv)
+        return gx, gv
+    fn(x, m, kind, pi, pj, p.h, cot["grho_in"], gx)
+    return (gx,)
+
+
+_BWD = {"xsph": (A._xsph_bwd, A._xsph_bwd_serial), "accel": (A._accel_bwd, A._accel_bwd_serial),
+        "drag": (A._drag_bwd, A._drag_bwd_serial), "density": (A._density_bwd, A._density_bwd_serial)}
+
+
+def _bwd_cloud(seed, **kw):
+    x, v, m, kind, p0 = _cloud(seed, **kw)
+    # viscosity with both terms, drag on kinds 1 and 3 (kind 2 has coefficient 0)
+    p = dataclasses.replace(p0, alpha=0.3, beta=0.2, drag=(3.0, 0.0, 1.0))
+    return x, v, m, kind, p
+
+
+def _check_bwd(name, x, v, m, kind, p, pi, pj, rho, cot, start, gas_only=False, changed=True):
+    par, ser = _BWD[name]
+    got = _run_bwd(name, par, x, v, m, kind, pi, pj, p, rho, cot, start, gas_only)
+    ref = _run_bwd(name, ser, x, v, m, kind, pi, pj, p, rho, cot, start, gas_only)
+    for g, r, s in zip(got, ref, start):
+        _close(g - s, r - s)   # the added terms, relative to their own magnitude
+        _close(g, r)
+        if name == "drag":
+            _bits_equal(g, r)  # per-pair terms in parallel, additions in pair order
+    if changed:
+        assert any(np.abs(r - s).max() > 0 for r, s in zip(ref, start)), name
+    return got
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("name", sorted(_BWD))
+def test_parallel_backward_kernels_equal_serial(seed, name):
+    x, v, m, kind, p = _bwd_cloud(seed)
+    pi, pj = neighbour_pairs(x, p.support)
+    ob = (kind[pi] > 0) != (kind[pj] > 0)
+    assert ob.sum() > 50 and np.any((kind[pi] > 0) & (kind[pj] > 0))  # object-gas and object-object pairs
+    rho, cot, start = _bwd_inputs(x, v, m, kind, p, pi, pj, seed)
+    for gas_only in ((True, False) if name == "xsph" else (False,)):
+        _check_bwd(name, x, v, m, kind, p, pi, pj, rho, cot, start, gas_only)
+    # pairs in both orientations and shuffled (the drag picks object-gas pairs either way round)
+    rng = np.random.default_rng(seed + 10)
+    flip = rng.random(pi.size) < 0.5
+    qi, qj = np.where(flip, pj, pi), np.where(flip, pi, pj)
+    perm = rng.permutation(pi.size)
+    _check_bwd(name, x, v, m, kind, p, qi[perm].copy(), qj[perm].copy(), rho, cot, start)
+
+
+@pytest.mark.parametrize("name", sorted(_BWD))
+def test_parallel_backward_kernels_short_pair_lists(name):
+    x, v, m, kind, p = _bwd_cloud(3, n=64, n_obj=2, per_obj=5)
+    pi, pj = neighbour_pairs(x, p.support)
+    og = np.nonzero((kind[pi] > 0) != (kind[pj] > 0))[0]
+    gg = np.nonzero((kind[pi] == 0) & (kind[pj] == 0))[0]
+    oo = np.nonzero((kind[pi] > 0) & (kind[pj] > 0))[0]
+    dragged = og[p.drag_by_kind()[np.maximum(kind[pi[og]], kind[pj[og]])] > 0]
+    assert dragged.size >= 3 and gg.size >= 3 and oo.size >= 1
+    rho, cot, start = _bwd_inputs(x, v, m, kind, p, pi, pj, 3)
+    rng = np.random.default_rng(4)
+    pool = [dragged, og, gg, oo]
+    for npairs in (0, 1, 2, 3):
+        for _ in range(6 if npairs else 1):
+            sel = np.array([rng.choice(pool[rng.integers(len(pool))]) for _ in range(npairs)], dtype=np.int64)
+            a, b = pi[sel], pj[sel]
+            swap = rng.random(npairs) < 0.5
+            qi, qj = np.where(swap, b, a).astype(np.int64), np.where(swap, a, b).astype(np.int64)
+            _check_bwd(name, x, v, m, kind, p, qi, qj, rho, cot, start, changed=False)
+    # a single dragged object-gas pair in either orientation moves the drag cotangents
+    k = dragged[0]
+    for qi, qj in ((pi[k:k + 1], pj[k:k + 1]), (pj[k:k + 1], pi[k:k + 1])):
+        _check_bwd(name, x, v, m, kind, p, qi.copy(), qj.copy(), rho, cot, start)
+
+
+def test_drag_pairs_blocked_equal_serial_selection():
+    x, v, m, kind, p = _bwd_cloud(5)
+    pi, pj = neighbour_pairs(x, p.support)
+    kd = p.drag_by_kind()
+    rng = np.random.default_rng(5)
+    perm = rng.permutation(pi.size)   # drag pairs all over the list, both orientations
+    flip = rng.random(pi.size) < 0.5
+    qi = np.where(flip, pj, pi)[perm]
+    qj = np.where(flip, pi, pj)[perm]
+    dragged = kd[np.maximum(kind[qi], kind[qj])] > 0
+    dragged &= (kind[qi] == 0) != (kind[qj] == 0)
+    only = np.nonzero(dragged)[0]
+    for n in (0, 1, 2, 3, 4, 7, 100, qi.size):
+        for a, b in ((qi[:n], qj[:n]), (qi[only[:n]], qj[only[:n]])):
+            got = A._drag_pairs_blocked(kind, a.copy(), b.copy(), kd)
+            ref = F._drag_pairs(kind, a.copy(), b.copy(), kd)
+            for u, w in zip(got, ref):
+                _bits_equal(u, w)
+    assert ref[0].size == min(n, only.size) > 1000
+
+
+def test_parallel_backward_kernels_thread_independent():
+    x, v, m, kind, p = _bwd_cloud(6)
+    pi, pj = neighbour_pairs(x, p.support)
+    rho, cot, start = _bwd_inputs(x, v, m, kind, p, pi, pj, 6)
+    old = numba.get_num_threads()
+    try:
+        res = []
+        for t in _threads():
+            numba.set_num_threads(t)
+            res.append({name: _run_bwd(name, par, x, v, m, kind, pi, pj, p, rho, cot, start)
+                        for name, (par, _) in _BWD.items()})
+    finally:
+        numba.set_num_threads(old)
+    for r in res[1:]:
+        for name in _BWD:
+            for u, w in zip(r[name], res[0][name]):
+                _bits_equal(u, w)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_step_vjp_thread_independent_with_walls_and_drag(seed):
+    x, v, m, kind, p, ext = _boxed_mixed(seed)
+    rng = np.random.default_rng(seed + 20)
+    gx, gv = rng.normal(size=x.shape), rng.normal(size=x.shape)
+    dt = p.dt_frame / p.substeps
+    old = numba.get_num_threads()
+    try:
+        res = []
+        for t in _threads():
+            numba.set_num_threads(t)
+            res.append(A.step_vjp(x, v, m, kind, p, dt, gx, gv, external=ext))
+    finally:
+        numba.set_num_threads(old)
+    for r in res[1:]:
+        for u, w in zip(r, res[0]):
+            _bits_equal(u, w)

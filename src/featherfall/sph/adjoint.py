@@ -18,6 +18,14 @@ the object-gas pairs: ``o`` an object particle with coefficient ``k_o``, ``g`` (
 its gas neighbours; ``d(|w| w)/dw = |w| I + w w^T / |w|`` (0 at ``w = 0``, where ``|w| w`` is
 still C1). This module back-propagates a cotangent ``(gx1, gv1)`` through these lines in
 reverse order; the four pair loops (XSPH, momentum, drag, density) are Numba kernels.
+Like the forward sums of :mod:`featherfall.sph.forces`, the XSPH, momentum and density
+loops split the pair list into the fixed ``_CHUNKS`` blocks, summed in parallel each into
+its own buffers (one per scattered output: ``gx``, ``gv``, ``grho``, the cotangent of
+``P / rho^2``), which are then added in block order: the result does not depend on the
+thread count and differs from one serial pass (``_xsph_bwd_serial``, ``_accel_bwd_serial``,
+``_density_bwd_serial``, kept as references) only by the order of the additions. The drag
+loop, over the few object-gas pairs, computes its per-pair terms in parallel and adds them
+serially in pair order, bit for bit ``_drag_bwd_serial``.
 
 What is held fixed: the masses, kinds, ``dt``, the external field and the neighbour
 pair list. Holding the pair list fixed loses nothing here: a pair enters or leaves the
@@ -56,9 +64,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
-from .forces import _drag_pairs, accelerations, density, has_drag, xsph_correction
+from .forces import _CHUNKS, _block, _drag_pairs, accelerations, density, has_drag, xsph_correction
 from .kernels import grad_factor, w_scalar
 from .model import SPHParams
 from .neighbours import neighbour_pairs
@@ -80,9 +88,31 @@ def _dgrad_over_r(r, h):
 
 
 @njit(cache=True)
-def _xsph_bwd(x, v1, m, rho, kind, pi, pj, h, eps, gas_only, gdv, gx, gv1, grho):
-    """Back-propagate the XSPH cotangent ``gdv``; adds to ``gx``, ``gv1``, ``grho``."""
-    for k in range(pi.shape[0]):
+def _add_blocks3(part, out, i0, i1):
+    """``out[i] += sum_c part[c, i]`` for rows ``i0..i1-1`` of a ``(_CHUNKS, n, 3)`` buffer,
+    the blocks added in block order."""
+    for i in range(i0, i1):
+        for d in range(3):
+            s = out[i, d]
+            for c in range(_CHUNKS):
+                s += part[c, i, d]
+            out[i, d] = s
+
+
+@njit(cache=True)
+def _add_blocks1(part, out, i0, i1):
+    """``out[i] += sum_c part[c, i]`` for ``i0..i1-1`` of a ``(_CHUNKS, n)`` buffer, in block order."""
+    for i in range(i0, i1):
+        s = out[i]
+        for c in range(_CHUNKS):
+            s += part[c, i]
+        out[i] = s
+
+
+@njit(cache=True)
+def _xsph_bwd_pairs(x, v1, m, rho, kind, pi, pj, h, eps, gas_only, gdv, k0, k1, gx, gv1, grho):
+    """The XSPH reverse terms of pairs ``k0..k1-1``, added to ``gx``, ``gv1``, ``grho``."""
+    for k in range(k0, k1):
         i = pi[k]
         j = pj[k]
         if not (kind[i] == 0 or kind[j] == 0):
@@ -119,15 +149,52 @@ def _xsph_bwd(x, v1, m, rho, kind, pi, pj, h, eps, gas_only, gdv, gx, gv1, grho)
 
 
 @njit(cache=True)
-def _accel_bwd(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta, ga, gx, gv, grho):
-    """Back-propagate the acceleration cotangent ``ga`` through Eq. 9 and Eq. 12."""
+def _xsph_bwd_serial(x, v1, m, rho, kind, pi, pj, h, eps, gas_only, gdv, gx, gv1, grho):
+    """:func:`_xsph_bwd` in one serial pass over the pairs (its reference)."""
+    _xsph_bwd_pairs(x, v1, m, rho, kind, pi, pj, h, eps, gas_only, gdv, 0, pi.shape[0], gx, gv1, grho)
+
+
+@njit(parallel=True, cache=True)
+def _xsph_bwd(x, v1, m, rho, kind, pi, pj, h, eps, gas_only, gdv, gx, gv1, grho):
+    """Back-propagate the XSPH cotangent ``gdv``; adds to ``gx``, ``gv1``, ``grho``. The
+    ``_CHUNKS`` pair blocks in parallel, one set of buffers each, added in block order."""
     n = x.shape[0]
-    pr = np.empty(n)
-    gpr = np.zeros(n)
-    for i in range(n):
-        pr[i] = p0 * ((rho[i] / rho0) ** gamma - 1.0) / (rho[i] * rho[i])
+    npairs = pi.shape[0]
+    pgx = np.empty((_CHUNKS, n, 3))
+    pgv = np.empty((_CHUNKS, n, 3))
+    pgr = np.empty((_CHUNKS, n))
+    for c in prange(_CHUNKS):
+        pgx[c] = 0.0
+        pgv[c] = 0.0
+        pgr[c] = 0.0
+        k0, k1 = _block(c, npairs)
+        _xsph_bwd_pairs(x, v1, m, rho, kind, pi, pj, h, eps, gas_only, gdv, k0, k1, pgx[c], pgv[c], pgr[c])
+    for c in prange(_CHUNKS):
+        i0, i1 = _block(c, n)
+        _add_blocks3(pgx, gx, i0, i1)
+        _add_blocks3(pgv, gv1, i0, i1)
+        _add_blocks1(pgr, grho, i0, i1)
+
+
+@njit(cache=True, inline="always")
+def _tait_q(ri, rho0, p0, gamma):
+    """``q = P(rho) / rho^2`` (Eq. 12)."""
+    return p0 * ((ri / rho0) ** gamma - 1.0) / (ri * ri)
+
+
+@njit(cache=True, inline="always")
+def _tait_dq(ri, rho0, p0, gamma):
+    """``dq/drho`` of :func:`_tait_q`."""
+    rg = (ri / rho0) ** gamma
+    return p0 * gamma * rg / (ri * ri * ri) - 2.0 * p0 * (rg - 1.0) / (ri * ri * ri)
+
+
+@njit(cache=True)
+def _accel_bwd_pairs(x, v, m, rho, pr, kind, pi, pj, h, c0, alpha, beta, ga, k0, k1, gx, gv, grho, gpr):
+    """The Eq. 9 reverse terms of pairs ``k0..k1-1`` (``pr = P / rho^2``), added to ``gx``,
+    ``gv``, ``grho`` and ``gpr`` (the cotangent of ``pr``)."""
     eta2 = 0.01 * h * h
-    for k in range(pi.shape[0]):
+    for k in range(k0, k1):
         i = pi[k]
         j = pj[k]
         if not (kind[i] == 0 or kind[j] == 0):
@@ -193,27 +260,113 @@ def _accel_bwd(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta, 
         gx[j, 0] -= gd0
         gx[j, 1] -= gd1
         gx[j, 2] -= gd2
-    for i in range(n):
-        ri = rho[i]
-        rg = (ri / rho0) ** gamma
-        dq = p0 * gamma * rg / (ri * ri * ri) - 2.0 * p0 * (rg - 1.0) / (ri * ri * ri)
-        grho[i] += gpr[i] * dq
 
 
 @njit(cache=True)
-def _drag_bwd(x, v, m, kind, pi, pj, h, kd, ga, gx, gv):
-    """Back-propagate the acceleration cotangent ``ga`` through the object drag and its gas
-    reactions (forward: :func:`featherfall.sph.forces._drag`); adds to ``gx``, ``gv``."""
+def _accel_bwd_serial(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta, ga, gx, gv, grho):
+    """:func:`_accel_bwd` in one serial pass over the pairs (its reference)."""
     n = x.shape[0]
-    po, pg = _drag_pairs(kind, pi, pj, kd)
-    npr = po.shape[0]
-    if npr == 0:
-        return
-    S = np.zeros(n)
-    U = np.zeros((n, 3))
-    B = np.zeros((n, 3))   # sum_g (m_o / m_g) W_og ga_g
-    W = np.empty(npr)
-    for k in range(npr):
+    pr = np.empty(n)
+    gpr = np.zeros(n)
+    for i in range(n):
+        pr[i] = _tait_q(rho[i], rho0, p0, gamma)
+    _accel_bwd_pairs(x, v, m, rho, pr, kind, pi, pj, h, c0, alpha, beta, ga, 0, pi.shape[0], gx, gv, grho, gpr)
+    for i in range(n):
+        grho[i] += gpr[i] * _tait_dq(rho[i], rho0, p0, gamma)
+
+
+@njit(parallel=True, cache=True)
+def _accel_bwd(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta, ga, gx, gv, grho):
+    """Back-propagate the acceleration cotangent ``ga`` through Eq. 9 and Eq. 12; adds to
+    ``gx``, ``gv``, ``grho``. The ``_CHUNKS`` pair blocks in parallel, one set of buffers
+    each (``gx``, ``gv``, ``grho`` and the cotangent of ``P / rho^2``), added in block order;
+    the per-particle passes in the same fixed blocks of particles."""
+    n = x.shape[0]
+    npairs = pi.shape[0]
+    pr = np.empty(n)
+    for c in prange(_CHUNKS):
+        i0, i1 = _block(c, n)
+        for i in range(i0, i1):
+            pr[i] = _tait_q(rho[i], rho0, p0, gamma)
+    pgx = np.empty((_CHUNKS, n, 3))
+    pgv = np.empty((_CHUNKS, n, 3))
+    pgr = np.empty((_CHUNKS, n))
+    pgp = np.empty((_CHUNKS, n))
+    for c in prange(_CHUNKS):
+        pgx[c] = 0.0
+        pgv[c] = 0.0
+        pgr[c] = 0.0
+        pgp[c] = 0.0
+        k0, k1 = _block(c, npairs)
+        _accel_bwd_pairs(x, v, m, rho, pr, kind, pi, pj, h, c0, alpha, beta, ga, k0, k1,
+                         pgx[c], pgv[c], pgr[c], pgp[c])
+    for c in prange(_CHUNKS):
+        i0, i1 = _block(c, n)
+        _add_blocks3(pgx, gx, i0, i1)
+        _add_blocks3(pgv, gv, i0, i1)
+        for i in range(i0, i1):
+            s = grho[i]
+            gp = 0.0
+            for b in range(_CHUNKS):
+                s += pgr[b, i]
+                gp += pgp[b, i]
+            grho[i] = s + gp * _tait_dq(rho[i], rho0, p0, gamma)
+
+
+@njit(cache=True)
+def _drag_select_block(kind, pi, pj, kd, k0, k1, o, g):
+    """The object-gas drag pairs among pairs ``k0..k1-1``, in order, written to
+    ``o[k0:], g[k0:]`` as in :func:`featherfall.sph.forces._drag_pairs`; returns their count."""
+    c = k0
+    for k in range(k0, k1):
+        i = pi[k]
+        j = pj[k]
+        ki = kind[i]
+        kj = kind[j]
+        if kj == 0 and ki > 0:
+            if kd[ki] > 0.0:
+                o[c] = i
+                g[c] = j
+                c += 1
+        elif ki == 0 and kj > 0:
+            if kd[kj] > 0.0:
+                o[c] = j
+                g[c] = i
+                c += 1
+    return c - k0
+
+
+@njit(parallel=True, cache=True)
+def _drag_pairs_blocked(kind, pi, pj, kd):
+    """:func:`featherfall.sph.forces._drag_pairs` (the same arrays, in the same order) with
+    the ``_CHUNKS`` pair blocks scanned in parallel."""
+    npairs = pi.shape[0]
+    o = np.empty(npairs, dtype=np.int64)
+    g = np.empty(npairs, dtype=np.int64)
+    cnt = np.zeros(_CHUNKS, dtype=np.int64)
+    for c in prange(_CHUNKS):
+        k0, k1 = _block(c, npairs)
+        cnt[c] = _drag_select_block(kind, pi, pj, kd, k0, k1, o, g)
+    tot = 0
+    for c in range(_CHUNKS):
+        tot += cnt[c]
+    oo = np.empty(tot, dtype=np.int64)
+    gg = np.empty(tot, dtype=np.int64)
+    pos = 0
+    for c in range(_CHUNKS):
+        k0 = _block(c, npairs)[0]
+        for k in range(cnt[c]):
+            oo[pos] = o[k0 + k]
+            gg[pos] = g[k0 + k]
+            pos += 1
+    return oo, gg
+
+
+@njit(cache=True)
+def _drag_bwd_gather(x, v, m, po, pg, h, ga, W, S, U, B):
+    """Every drag pair in one pass: ``W`` of each, and its terms of ``S``, ``U`` and
+    ``B = sum_g (m_o / m_g) W_og ga_g`` added at the object particle."""
+    for k in range(po.shape[0]):
         i = po[k]
         j = pg[k]
         d0 = x[i, 0] - x[j, 0]
@@ -226,11 +379,39 @@ def _drag_bwd(x, v, m, kind, pi, pj, h, kd, ga, gx, gv):
         for c in range(3):
             U[i, c] += w * v[j, c]
             B[i, c] += r * ga[j, c]
-    F = np.zeros((n, 3))    # drag D_o
-    u = np.zeros((n, 3))    # Shepard air velocity
-    gU = np.zeros((n, 3))   # dL/dU_o = gw_o / S_o
-    gSd = np.zeros(n)       # direct dL/dS_o of the reactions, (D_o . B_o) / S_o^2
-    for i in range(n):
+
+
+@njit(cache=True)
+def _drag_weights(x, po, pg, h, k0, k1, W):
+    """``W`` of drag pairs ``k0..k1-1`` (as :func:`_drag_bwd_gather` computes it)."""
+    for k in range(k0, k1):
+        i = po[k]
+        j = pg[k]
+        d0 = x[i, 0] - x[j, 0]
+        d1 = x[i, 1] - x[j, 1]
+        d2 = x[i, 2] - x[j, 2]
+        W[k] = w_scalar(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), h)
+
+
+@njit(cache=True)
+def _drag_sums(v, m, po, pg, ga, W, S, U, B):
+    """:func:`_drag_bwd_gather` on given weights ``W``: the sums, in pair order."""
+    for k in range(po.shape[0]):
+        i = po[k]
+        j = pg[k]
+        w = W[k]
+        S[i] += w
+        r = m[i] / m[j] * w
+        for c in range(3):
+            U[i, c] += w * v[j, c]
+            B[i, c] += r * ga[j, c]
+
+
+@njit(cache=True)
+def _drag_bwd_objects(v, kind, kd, ga, S, U, B, F, u, gU, gSd, gv):
+    """Every object particle (gas and those with ``S_i = 0`` skipped): its drag ``F``, air
+    velocity ``u``, ``gU = dL/dU``, ``gSd``; its own velocity cotangent added to ``gv``."""
+    for i in range(v.shape[0]):
         if kind[i] == 0 or S[i] <= 0.0:
             continue
         k_o = kd[kind[i]]
@@ -260,7 +441,12 @@ def _drag_bwd(x, v, m, kind, pi, pj, h, kd, ga, gx, gv):
         gU[i, 0] = g0 / si
         gU[i, 1] = g1 / si
         gU[i, 2] = g2 / si
-    for k in range(npr):
+
+
+@njit(cache=True)
+def _drag_bwd_scatter(x, v, m, po, pg, h, ga, W, S, F, u, gU, gSd, gx, gv):
+    """Every drag pair in one pass: its position and gas-velocity cotangents, added to ``gx``, ``gv``."""
+    for k in range(po.shape[0]):
         i = po[k]
         j = pg[k]
         if S[i] <= 0.0:
@@ -283,9 +469,106 @@ def _drag_bwd(x, v, m, kind, pi, pj, h, kd, ga, gx, gv):
 
 
 @njit(cache=True)
-def _density_bwd(x, m, kind, pi, pj, h, grho, gx):
-    """Back-propagate the density cotangent ``grho`` to positions."""
-    for k in range(pi.shape[0]):
+def _drag_pair_terms(x, v, m, po, pg, h, ga, S, F, u, gU, gSd, k0, k1, Q):
+    """``Q[k] = f d`` of drag pairs ``k0..k1-1`` (the position cotangent of
+    :func:`_drag_bwd_scatter`, +Q at the object particle, -Q at the gas one)."""
+    for k in range(k0, k1):
+        i = po[k]
+        j = pg[k]
+        if S[i] <= 0.0:
+            continue
+        d0 = x[i, 0] - x[j, 0]
+        d1 = x[i, 1] - x[j, 1]
+        d2 = x[i, 2] - x[j, 2]
+        r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        gwk = gSd[i] - m[i] / m[j] * (ga[j, 0] * F[i, 0] + ga[j, 1] * F[i, 1] + ga[j, 2] * F[i, 2]) / S[i]
+        for c in range(3):
+            gwk += gU[i, c] * (v[j, c] - u[i, c])
+        f = gwk * grad_factor(r, h)
+        Q[k, 0] = f * d0
+        Q[k, 1] = f * d1
+        Q[k, 2] = f * d2
+
+
+@njit(cache=True)
+def _drag_scatter_terms(po, pg, W, S, gU, Q, gx, gv):
+    """:func:`_drag_bwd_scatter` on given terms ``Q``: the additions, in pair order."""
+    for k in range(po.shape[0]):
+        i = po[k]
+        j = pg[k]
+        if S[i] <= 0.0:
+            continue
+        for c in range(3):
+            gv[j, c] += W[k] * gU[i, c]
+        gx[i, 0] += Q[k, 0]
+        gx[i, 1] += Q[k, 1]
+        gx[i, 2] += Q[k, 2]
+        gx[j, 0] -= Q[k, 0]
+        gx[j, 1] -= Q[k, 1]
+        gx[j, 2] -= Q[k, 2]
+
+
+@njit(cache=True)
+def _drag_bwd_serial(x, v, m, kind, pi, pj, h, kd, ga, gx, gv):
+    """:func:`_drag_bwd` in serial passes (its reference)."""
+    n = x.shape[0]
+    po, pg = _drag_pairs(kind, pi, pj, kd)
+    npr = po.shape[0]
+    if npr == 0:
+        return
+    S = np.zeros(n)
+    U = np.zeros((n, 3))
+    B = np.zeros((n, 3))   # sum_g (m_o / m_g) W_og ga_g
+    W = np.empty(npr)
+    _drag_bwd_gather(x, v, m, po, pg, h, ga, W, S, U, B)
+    F = np.zeros((n, 3))    # drag D_o
+    u = np.zeros((n, 3))    # Shepard air velocity
+    gU = np.zeros((n, 3))   # dL/dU_o = gw_o / S_o
+    gSd = np.zeros(n)       # direct dL/dS_o of the reactions, (D_o . B_o) / S_o^2
+    _drag_bwd_objects(v, kind, kd, ga, S, U, B, F, u, gU, gSd, gv)
+    _drag_bwd_scatter(x, v, m, po, pg, h, ga, W, S, F, u, gU, gSd, gx, gv)
+
+
+@njit(parallel=True, cache=True)
+def _drag_bwd(x, v, m, kind, pi, pj, h, kd, ga, gx, gv):
+    """Back-propagate the acceleration cotangent ``ga`` through the object drag and its gas
+    reactions (forward: :func:`featherfall.sph.forces._drag`); adds to ``gx``, ``gv``.
+
+    The drag pairs are few (object-gas pairs only), so per-block ``(n, 3)`` buffers would
+    cost more than the pairs: the drag pairs are picked in the ``_CHUNKS`` pair blocks in
+    parallel; the per-pair arithmetic (kernel weights, then the position terms) runs in
+    ``_CHUNKS`` blocks of drag pairs in parallel, each pair writing its own slot; the sums
+    and scatters of those per-pair values run serially in pair order, exactly as in
+    :func:`_drag_bwd_serial`, whose result this equals bit for bit."""
+    n = x.shape[0]
+    po, pg = _drag_pairs_blocked(kind, pi, pj, kd)
+    npr = po.shape[0]
+    if npr == 0:
+        return
+    W = np.empty(npr)
+    for c in prange(_CHUNKS):
+        k0, k1 = _block(c, npr)
+        _drag_weights(x, po, pg, h, k0, k1, W)
+    S = np.zeros(n)
+    U = np.zeros((n, 3))
+    B = np.zeros((n, 3))
+    _drag_sums(v, m, po, pg, ga, W, S, U, B)
+    F = np.zeros((n, 3))
+    u = np.zeros((n, 3))
+    gU = np.zeros((n, 3))
+    gSd = np.zeros(n)
+    _drag_bwd_objects(v, kind, kd, ga, S, U, B, F, u, gU, gSd, gv)
+    Q = np.empty((npr, 3))
+    for c in prange(_CHUNKS):
+        k0, k1 = _block(c, npr)
+        _drag_pair_terms(x, v, m, po, pg, h, ga, S, F, u, gU, gSd, k0, k1, Q)
+    _drag_scatter_terms(po, pg, W, S, gU, Q, gx, gv)
+
+
+@njit(cache=True)
+def _density_bwd_pairs(x, m, kind, pi, pj, h, grho, k0, k1, gx):
+    """The density reverse terms of pairs ``k0..k1-1``, added to ``gx``."""
+    for k in range(k0, k1):
         i = pi[k]
         j = pj[k]
         if not (kind[i] == 0 or kind[j] == 0):
@@ -304,6 +587,28 @@ def _density_bwd(x, m, kind, pi, pj, h, grho, gx):
         gx[j, 0] -= f * d0
         gx[j, 1] -= f * d1
         gx[j, 2] -= f * d2
+
+
+@njit(cache=True)
+def _density_bwd_serial(x, m, kind, pi, pj, h, grho, gx):
+    """:func:`_density_bwd` in one serial pass over the pairs (its reference)."""
+    _density_bwd_pairs(x, m, kind, pi, pj, h, grho, 0, pi.shape[0], gx)
+
+
+@njit(parallel=True, cache=True)
+def _density_bwd(x, m, kind, pi, pj, h, grho, gx):
+    """Back-propagate the density cotangent ``grho`` to positions (adds to ``gx``); the
+    ``_CHUNKS`` pair blocks in parallel, one buffer each, added in block order."""
+    n = x.shape[0]
+    npairs = pi.shape[0]
+    pgx = np.empty((_CHUNKS, n, 3))
+    for c in prange(_CHUNKS):
+        pgx[c] = 0.0
+        k0, k1 = _block(c, npairs)
+        _density_bwd_pairs(x, m, kind, pi, pj, h, grho, k0, k1, pgx[c])
+    for c in prange(_CHUNKS):
+        i0, i1 = _block(c, n)
+        _add_blocks3(pgx, gx, i0, i1)
 
 
 def _rigid_mean_T(g, m, kind):
