@@ -36,7 +36,9 @@ from .model import SPHParams
 
 #: Blocks the pair list is split into for the parallel sums (so at most this many threads
 #: work on one sum). Fixed, so the summation order (and hence every result, bit for bit)
-#: does not depend on the number of threads.
+#: does not depend on the number of threads. The compiled kernels of this module and of
+#: ``adjoint`` read it as a constant, and Numba's cache of ``adjoint`` does not follow a change
+#: made here: clear both modules' caches (``__pycache__/*.nbi``, ``*.nbc``) after changing it.
 _CHUNKS = 2
 
 
