@@ -31,15 +31,6 @@ from featherfall.spacetime.solver import NeighbourOperators, wind_lattice_nodes
 from paper_problem import paper_problem
 
 
-def _median(fn, repeats):
-    out = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return statistics.median(out)
-
-
 def _alternate(old, new, repeats):
     """Medians of old() and new(), each timed once per round, rounds alternating the order."""
     to, tn = [], []
@@ -94,7 +85,7 @@ def main() -> None:
                                 frames_per_node=5, smoothness=1e-3)
     op = system.normal
     shape = system.shape
-    band = np.ascontiguousarray(op.bandT.T)
+    band = op.bandT
     lam = op.lam
 
     def build_csr():
@@ -108,8 +99,7 @@ def main() -> None:
     t = time.perf_counter()
     windfit._NormalOperator(band, shape, lam)
     first_op = time.perf_counter() - t
-    t_build_csr = _median(build_csr, 3)
-    t_build_op = _median(lambda: windfit._NormalOperator(band, shape, lam), 3)
+    t_build_csr, t_build_op = _alternate(build_csr, lambda: windfit._NormalOperator(band, shape, lam), 3)
     x = rng.normal(size=(A.shape[0], 3))
     tcsr, top = _alternate(lambda: A @ x + pen @ x, lambda: op @ x, args.repeats)
     ref = A @ x + pen @ x

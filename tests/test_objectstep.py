@@ -48,6 +48,18 @@ def _step(prob, X, V, opts, **kw):
     return obj, e, object_step(prob, X, V, keep, None, obj.w, opts.c32, opts.w, cs, cs, **kw)
 
 
+SMALL = feather_scene("small", 24, {"a": (1.5, 3.0, 1.5), "b": (2.5, 3.0, 2.5)},
+                      constraint("a", 23, position=(1.6, 2.5, 1.7))
+                      + constraint("b", 23, position=(2.4, 2.4, 2.6), radius=0.05), seed=4)
+
+
+def _small(tmp_path):
+    """SMALL planned, with 1 m gas and 3 particles per leaf."""
+    scene = parse_scene(SMALL)
+    npz, _ = write_plan(plan_scene(scene), tmp_path)
+    return OptimisationProblem.from_plan(scene, npz, gas_spacing=1.0, particles_per_object=3)
+
+
 def test_from_a_wrong_path_the_step_finds_the_exact_free_fall(tmp_path):
     fall_c, fall_v = _free_fall()
     t = np.arange(FRAMES)[:, None] / 30.0
@@ -93,9 +105,7 @@ def test_exact_constraints_and_the_trust_region_hold(tmp_path):
 def test_with_gas_the_model_is_exact_at_the_current_iterate(tmp_path):
     """Σ over objects of the model's cost at z0 = the objects' exact share of c1 E_x + c2 E_v and
     of E_c's temporal part (drag, pressure and walls all included through the defect term)."""
-    scene = parse_scene(SMALL)
-    npz, _ = write_plan(plan_scene(scene), tmp_path)
-    prob = OptimisationProblem.from_plan(scene, npz, gas_spacing=1.0, particles_per_object=3)
+    prob = _small(tmp_path)
     X, V = prob.constraints.project(prob.X0, prob.V0)
     opts = OptimiseOptions()
     obj, keep, _ = _predicted(prob, X, V, opts)
@@ -116,15 +126,8 @@ def test_with_gas_the_model_is_exact_at_the_current_iterate(tmp_path):
     assert res.model_after < res.model_before
 
 
-SMALL = feather_scene("small", 24, {"a": (1.5, 3.0, 1.5), "b": (2.5, 3.0, 2.5)},
-                      constraint("a", 23, position=(1.6, 2.5, 1.7))
-                      + constraint("b", 23, position=(2.4, 2.4, 2.6), radius=0.05), seed=4)
-
-
 def test_the_object_stage_in_the_solver_is_monotone_and_keeps_constraints(tmp_path):
-    scene = parse_scene(SMALL)
-    npz, _ = write_plan(plan_scene(scene), tmp_path)
-    prob = OptimisationProblem.from_plan(scene, npz, gas_spacing=1.0, particles_per_object=3)
+    prob = _small(tmp_path)
     res = optimise(prob, OptimiseOptions(outer=2, iterations=1, object_rounds=2))
     assert res.accepted_object_steps >= 1
     assert all(b <= a for a, b in zip(res.cost, res.cost[1:]))
@@ -137,9 +140,7 @@ def test_spatial_targets_give_the_exact_change_of_e_c_spatial_part(tmp_path):
     the spatial part computed row by row from the frame's averaging operator."""
     from featherfall.spacetime.objectstep import spatial_targets
 
-    scene = parse_scene(SMALL)
-    npz, _ = write_plan(plan_scene(scene), tmp_path)
-    prob = OptimisationProblem.from_plan(scene, npz, gas_spacing=1.0, particles_per_object=3)
+    prob = _small(tmp_path)
     rng = np.random.default_rng(5)
     X = prob.X0 + 0.05 * rng.normal(size=prob.X0.shape)  # objects close to the gas and to each other
     V = rng.normal(size=prob.V0.shape)
@@ -172,9 +173,7 @@ def test_the_chain_jacobian_matches_finite_differences(tmp_path):
     E_c's temporal and spatial rows) against central differences, away from the current iterate."""
     from featherfall.spacetime.objectstep import object_chains, spatial_targets
 
-    scene = parse_scene(SMALL)
-    npz, _ = write_plan(plan_scene(scene), tmp_path)
-    prob = OptimisationProblem.from_plan(scene, npz, gas_spacing=1.0, particles_per_object=3)
+    prob = _small(tmp_path)
     X, V = prob.constraints.project(prob.X0, prob.V0)
     opts = OptimiseOptions()
     obj, keep, _ = _predicted(prob, X, V, opts)

@@ -148,7 +148,7 @@ def test_operator_from_pairs_equals_the_one_from_neighbour_lists():
     from scipy.spatial import cKDTree
 
     from featherfall.spacetime.solver import NeighbourOperators
-    from featherfall.spacetime.terms import spatial_mean_from_pairs
+    from featherfall.spacetime.terms import spatial_mean_from_index_pairs
 
     rng = np.random.default_rng(4)
     x = rng.uniform(0, 3, size=(400, 3))
@@ -157,9 +157,9 @@ def test_operator_from_pairs_equals_the_one_from_neighbour_lists():
     lists = [np.array(nb) for nb in tree.query_ball_point(x, r)]
     ref = spatial_mean_operator(lists, len(x))
     pairs = tree.query_pairs(r, output_type="ndarray")
-    A = spatial_mean_from_pairs(pairs, len(x))
+    A = spatial_mean_from_index_pairs(pairs[:, 0], pairs[:, 1], len(x))
     assert abs(A - ref).max() < 1e-15
     assert np.any(A.getnnz(axis=1) == 0)  # some points have no neighbour: empty rows
     ops = NeighbourOperators(x[None], r)
     assert abs(ops[0] - ref).max() < 1e-15
-    assert spatial_mean_from_pairs(np.zeros((0, 2), int), 5).nnz == 0
+    assert spatial_mean_from_index_pairs(np.zeros(0, int), np.zeros(0, int), 5).nnz == 0

@@ -151,15 +151,15 @@ def test_wind_normal_matrix_matches_the_design_matrix_and_the_solve_matches_a_di
         grid = WindGrid(np.zeros(3), np.full(3, 2.0), np.linspace(0.0, 1.0, nt), np.zeros((nt, nodes, nodes, nodes, 3)))
         shape = grid.shape
         ncoef = int(np.prod(shape))
-        band = np.zeros((ncoef, 81))
+        band = np.zeros((81, ncoef))
         rhs = np.zeros((ncoef, 3))
         rows, cols, vals, f_all = [], [], [], []
         for k, t in enumerate(rng.uniform(0.0, 1.0, size=6)):
             pts = rng.uniform(-0.2, 2.2, size=(40, 3))  # some outside the lattice (clamped)
             idx, w = grid.weights(pts, t)
             f = rng.normal(size=(40, 3))
-            windfit._accumulate(np.ascontiguousarray(idx), np.ascontiguousarray(w), f, windfit._corner_codes(),
-                                band, rhs)
+            windfit._accumulate_slots(idx, w, windfit._corner_codes(), band)
+            windfit._accumulate_rhs(idx, w, f, rhs)
             rows.append(np.repeat(np.arange(40) + 40 * k, 16))
             cols.append(idx.ravel())
             vals.append(w.ravel())
@@ -189,15 +189,10 @@ def test_the_matrix_free_normal_operator_equals_the_assembled_matrices():
         grid = WindGrid(np.zeros(3), np.full(3, 2.0), np.linspace(0.0, 1.0, nt), np.zeros((nt, nodes, nodes, nodes, 3)))
         shape = grid.shape
         ncoef = int(np.prod(shape))
-        band = np.zeros((ncoef, 81))
-        rhs = np.zeros((ncoef, 3))
-        slots = np.zeros((81, ncoef))
+        band = np.zeros((81, ncoef))
         for t in rng.uniform(0.0, 1.0, size=5):
             idx, w = grid.weights(rng.uniform(-0.2, 2.2, size=(50, 3)), t)
-            windfit._accumulate(np.ascontiguousarray(idx), np.ascontiguousarray(w), rng.normal(size=(50, 3)),
-                                windfit._corner_codes(), band, rhs)
-            windfit._accumulate_slots(idx, w, windfit._corner_codes(), slots)
-        np.testing.assert_array_equal(slots, band.T)  # the slot-major accumulation is the same band
+            windfit._accumulate_slots(idx, w, windfit._corner_codes(), band)
         lam = 0.37
         D = windfit._second_differences(shape)
         M = windfit._band_matrix(band, shape) + lam * (D.T @ D) + 1e-6 * lam * sp.identity(ncoef)

@@ -132,6 +132,26 @@ def _wind_temporal(t, t0, decay, ramp):
     return s * math.exp(-u / decay)
 
 
+@nb.njit(cache=True, inline="always")
+def _segment_terms(px, py, pz, p1x, p1y, p1z, p2x, p2y, p2z, r0sq, rc):
+    """Eq. 13's geometry at one point for the segment p1 → p2 (r0sq = |p2 − p1|²): whether it is
+    defined there, the numerator r0·r1/|r1| − r0·r2/|r2| and denominator 4π (|r1 × r2|² + rc² |r0|²)
+    of the point's strength factor, and r1 × r2 (r1 = x − p1, r2 = x − p2)."""
+    r1x, r1y, r1z = px - p1x, py - p1y, pz - p1z
+    r2x, r2y, r2z = px - p2x, py - p2y, pz - p2z
+    n1 = math.sqrt(r1x * r1x + r1y * r1y + r1z * r1z)
+    n2 = math.sqrt(r2x * r2x + r2y * r2y + r2z * r2z)
+    cx = r1y * r2z - r1z * r2y
+    cy = r1z * r2x - r1x * r2z
+    cz = r1x * r2y - r1y * r2x
+    den = 4.0 * math.pi * (cx * cx + cy * cy + cz * cz + rc * rc * r0sq)
+    if den < 1e-300 or n1 < 1e-300 or n2 < 1e-300:
+        return False, 0.0, den, cx, cy, cz
+    r0x, r0y, r0z = p2x - p1x, p2y - p1y, p2z - p1z
+    num = (r0x * r1x + r0y * r1y + r0z * r1z) / n1 - (r0x * r2x + r0y * r2y + r0z * r2z) / n2
+    return True, num, den, cx, cy, cz
+
+
 @nb.njit(parallel=True, cache=True)
 def _eval_vortices(points, t, params):
     n = points.shape[0]
@@ -144,17 +164,10 @@ def _eval_vortices(points, t, params):
         r0x, r0y, r0z = p2x - p1x, p2y - p1y, p2z - p1z
         r0sq = r0x * r0x + r0y * r0y + r0z * r0z
         for i in nb.prange(n):
-            r1x, r1y, r1z = points[i, 0] - p1x, points[i, 1] - p1y, points[i, 2] - p1z
-            r2x, r2y, r2z = points[i, 0] - p2x, points[i, 1] - p2y, points[i, 2] - p2z
-            n1 = math.sqrt(r1x * r1x + r1y * r1y + r1z * r1z)
-            n2 = math.sqrt(r2x * r2x + r2y * r2y + r2z * r2z)
-            cx = r1y * r2z - r1z * r2y
-            cy = r1z * r2x - r1x * r2z
-            cz = r1x * r2y - r1y * r2x
-            den = 4.0 * math.pi * (cx * cx + cy * cy + cz * cz + rc * rc * r0sq)
-            if den < 1e-300 or n1 < 1e-300 or n2 < 1e-300:
+            ok, num, den, cx, cy, cz = _segment_terms(points[i, 0], points[i, 1], points[i, 2], p1x, p1y, p1z,
+                                                      p2x, p2y, p2z, r0sq, rc)
+            if not ok:
                 continue
-            num = (r0x * r1x + r0y * r1y + r0z * r1z) / n1 - (r0x * r2x + r0y * r2y + r0z * r2z) / n2
             s = g * num / den
             out[i, 0] += s * cx
             out[i, 1] += s * cy

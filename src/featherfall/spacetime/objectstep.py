@@ -214,6 +214,9 @@ class _Chain:
         self.bx, self.bv, self.W, self.ok, self.k, self.ext = bx, bv, W, ok, k, ext
         self.g, self.dts, self.substeps, self.lo, self.hi = g, dts, substeps, lo, hi
         self.T, self.has_t, self.sx, self.sv, self.st, self.ss, self.ubar = T, has_t, sx, sv, st, ss, ubar
+        Tc = T.tocoo()  # the temporal rows' entries, for the Jacobian
+        rows = has_t[Tc.row]
+        self._t_row, self._t_col, self._t_val = Tc.row[rows], Tc.col[rows], Tc.data[rows]
         self.m0x, self.m0v = self.model(c[:-1], u[:-1], ext0)[:2]
         F = len(c)
         self.col_c = np.full(F, -1)
@@ -308,10 +311,7 @@ class _Chain:
         f = np.arange(F)
         ht = self.has_t
         block(rt0 + 3 * f[ht], self.col_u[f[ht]], np.broadcast_to(self.st * eye, (int(ht.sum()), 3, 3)))
-        Tc = self.T.tocoo()
-        tr, tk = Tc.row[ht[Tc.row]], Tc.col[ht[Tc.row]]
-        tv = Tc.data[ht[Tc.row]]
-        block(rt0 + 3 * tr, self.col_u[tk], -self.st * tv[:, None, None] * eye)
+        block(rt0 + 3 * self._t_row, self.col_u[self._t_col], -self.st * self._t_val[:, None, None] * eye)
         block(rs0 + 3 * f, self.col_u[f], self.ss[:, 0][:, None, None] * eye)
         n = 3 * (self.ci.size + self.ui.size)
         m = 6 * (F - 1) + 6 * F

@@ -40,7 +40,7 @@ from .constraints import ConstraintSet
 from .objectstep import SAME_FIELD, object_step, spatial_targets
 from .predictor import SPHPredictor
 from .problem import OptimisationProblem
-from .terms import SmoothnessTerm, spatial_mean_from_pairs
+from .terms import SmoothnessTerm, spatial_mean_from_index_pairs
 from .vortexfit import estimate_forces, fit_vortex, needed_forces
 from .windfit import WindGrid, WindSystem
 
@@ -147,8 +147,7 @@ class NeighbourOperators:
     def __getitem__(self, f: int):
         op = self._cache.get(f)
         if op is None:
-            pi, pj = neighbour_pairs(self.X[f], self.radius)
-            op = spatial_mean_from_pairs(np.stack([pi, pj], axis=1), self.X.shape[1])
+            op = spatial_mean_from_index_pairs(*neighbour_pairs(self.X[f], self.radius), self.X.shape[1])
             self._cache[f] = op
             while len(self._cache) > self.keep:
                 self._cache.pop(next(iter(self._cache)))
@@ -544,9 +543,9 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
 
     base: dict = {}  # the object particles' predictions at the current X, V and field ({} if stale)
 
-    def objective(vs, wd, field=None):
-        """The objective under vortices vs and wind wd (``field``: their external_field at X, if known)."""
-        o = Objective(problem, opts, field if field is not None else external_field(vs, X, dt, wd), cache_frames=cache)
+    def objective(vs, wd, ext=None):
+        """The objective under vortices vs and wind wd (``ext``: their external_field at X, if known)."""
+        o = Objective(problem, opts, ext if ext is not None else external_field(vs, X, dt, wd), cache_frames=cache)
         o.refresh_neighbours(X, keep=cache + 4 * opts.w + 2)
         return o
 
@@ -558,8 +557,8 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         e, _, _, parts = o.window(Xs, Vs, 0, F - 1).evaluate(Xs, Vs, grad=False, keep=keep, velocities=pv)
         return e, parts, keep, pv
 
-    def fresh(vs, wd, field=None):
-        o = objective(vs, wd, field)
+    def fresh(vs, wd, ext=None):
+        o = objective(vs, wd, ext)
         e, parts, o.kept, o.predicted_v = full(o, X, V)
         return o, (_Totals(o, parts) if np.isfinite(e) else None)
 

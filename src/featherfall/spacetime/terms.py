@@ -111,13 +111,12 @@ def _row_normalised_csr(pi, pj, n):
     return data, indices, indptr
 
 
-def spatial_mean_from_pairs(pairs: np.ndarray, n: int) -> sp.csr_matrix:
-    """``spatial_mean_operator`` from an (m, 2) array of unordered neighbour pairs (i ≠ j, each
-    pair once), built as CSR directly (a Numba pass: 14 ms a frame through SciPy's COO
-    conversion at paper scale, BENCHMARKS.md)."""
-    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    data, indices, indptr = _row_normalised_csr(np.ascontiguousarray(pairs[:, 0]),
-                                                np.ascontiguousarray(pairs[:, 1]), int(n))
+def spatial_mean_from_index_pairs(pi: np.ndarray, pj: np.ndarray, n: int) -> sp.csr_matrix:
+    """``spatial_mean_operator`` from unordered neighbour pairs given as index arrays (pi[k], pj[k]),
+    i ≠ j, each pair once, built as CSR directly (a Numba pass: SciPy's COO conversion took most
+    of a frame's 10.5 ms at paper scale, BENCHMARKS.md)."""
+    data, indices, indptr = _row_normalised_csr(np.ascontiguousarray(pi, dtype=np.int64),
+                                                np.ascontiguousarray(pj, dtype=np.int64), int(n))
     return sp.csr_matrix((data, indices, indptr), shape=(n, n))
 
 

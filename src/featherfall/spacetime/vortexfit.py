@@ -27,7 +27,7 @@ import numba as nb
 import numpy as np
 from scipy.optimize import least_squares
 
-from ..fields import SpacetimeVortex
+from ..fields import SpacetimeVortex, _segment_terms
 
 
 @dataclass
@@ -109,7 +109,8 @@ def _poles(theta):
 
 @nb.njit(cache=True)
 def _residual_nb(theta, points, times, forces):
-    """(_model(theta, points, times) - forces).ravel(), same operations as _eval_vortices."""
+    """(_model(theta, points, times) - forces).ravel(), through the same per-point geometry as
+    _eval_vortices (``fields._segment_terms``)."""
     n = points.shape[0]
     p1, p2, _, _, _, _ = _poles(theta)
     om, t0, dur, rc = theta[6], theta[7], math.exp(theta[8]), math.exp(theta[9])
@@ -119,16 +120,9 @@ def _residual_nb(theta, points, times, forces):
     out = np.empty(3 * n)
     for i in range(n):
         fx = fy = fz = 0.0
-        r1x, r1y, r1z = points[i, 0] - p1[0], points[i, 1] - p1[1], points[i, 2] - p1[2]
-        r2x, r2y, r2z = points[i, 0] - p2[0], points[i, 1] - p2[1], points[i, 2] - p2[2]
-        n1 = math.sqrt(r1x * r1x + r1y * r1y + r1z * r1z)
-        n2 = math.sqrt(r2x * r2x + r2y * r2y + r2z * r2z)
-        cx = r1y * r2z - r1z * r2y
-        cy = r1z * r2x - r1x * r2z
-        cz = r1x * r2y - r1y * r2x
-        den = 4.0 * math.pi * (cx * cx + cy * cy + cz * cz + rc * rc * r0sq)
-        if om != 0.0 and not (den < 1e-300 or n1 < 1e-300 or n2 < 1e-300):
-            num = (r0x * r1x + r0y * r1y + r0z * r1z) / n1 - (r0x * r2x + r0y * r2y + r0z * r2z) / n2
+        ok, num, den, cx, cy, cz = _segment_terms(points[i, 0], points[i, 1], points[i, 2], p1[0], p1[1], p1[2],
+                                                  p2[0], p2[1], p2[2], r0sq, rc)
+        if om != 0.0 and ok:
             s = om * num / den
             u = (times[i] - t0) / dur
             g = math.exp(c4 * u * u)

@@ -167,26 +167,10 @@ def _corner_codes() -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def _accumulate(idx, w, f, codes, band, rhs):
-    """band[c, o] += w_a w_b for every sample's corner pair (a, b), o = codes[a, b] the 3⁴ offset
-    code of b − a (each lattice index offset in −1..1); rhs[c] += w_a f."""
-    ns, nk = idx.shape
-    for s in range(ns):
-        for a in range(nk):
-            ia = idx[s, a]
-            wa = w[s, a]
-            if wa == 0.0:
-                continue
-            for d in range(3):
-                rhs[ia, d] += wa * f[s, d]
-            for b in range(nk):
-                band[ia, codes[a, b]] += wa * w[s, b]
-
-
-@nb.njit(cache=True)
 def _accumulate_slots(idx, w, codes, bandT):
-    """``_accumulate``'s band alone, slot-major: bandT[o, c] += w_a w_b (the layout of
-    :class:`_NormalOperator`)."""
+    """The normal matrix's band, slot-major: bandT[o, c] += w_a w_b for every sample's corner
+    pair (a, b), o = codes[a, b] the 3⁴ offset code of b − a (each lattice index offset in −1..1);
+    the layout :class:`_NormalOperator` reads."""
     ns, nk = idx.shape
     for s in range(ns):
         for a in range(nk):
@@ -198,11 +182,13 @@ def _accumulate_slots(idx, w, codes, bandT):
                 bandT[codes[a, b], ia] += wa * w[s, b]
 
 
-def _band_matrix(band: np.ndarray, shape: tuple[int, ...]) -> sp.csr_matrix:
-    """The (ncoef, ncoef) sparse matrix of a band of 81 lattice-offset diagonals: entry (c, code)
-    sits in column c + (the flat offset of the code), since a lattice offset is a fixed flat one.
-    Built as CSR directly, 81 slots a row (a slot whose column falls off the lattice holds 0,
-    since no sample has a corner there), then the zeros dropped."""
+def _band_matrix(bandT: np.ndarray, shape: tuple[int, ...]) -> sp.csr_matrix:
+    """The (ncoef, ncoef) SciPy matrix of the slot-major band (``_accumulate_slots``) of 81
+    lattice-offset diagonals: entry (code, c) sits in row c, column c + (the flat offset of the
+    code), since a lattice offset is a fixed flat one.  Built as CSR directly, 81 slots a row (a
+    slot whose column falls off the lattice holds 0, since no sample has a corner there), then the
+    zeros dropped.  The tests' and benchmarks' reference for :class:`_NormalOperator`."""
+    band = np.asarray(bandT, dtype=np.float64).T
     ncoef = band.shape[0]
     strides = np.array([int(np.prod(shape[k + 1:])) for k in range(4)])
     codes = np.arange(81)
@@ -296,10 +282,9 @@ class _NormalOperator:
 
     CENTRE = 40  # the slot of offset (0, 0, 0, 0): 27 + 9 + 3 + 1
 
-    def __init__(self, band: np.ndarray | None, shape: tuple[int, ...], lam: float, eps: float = 1e-6,
-                 bandT: np.ndarray | None = None):
-        """``band`` (ncoef, 81) as ``_accumulate`` builds it, or ``bandT`` (81, ncoef) slot-major."""
-        self.bandT = np.ascontiguousarray(bandT if bandT is not None else np.asarray(band, dtype=np.float64).T)
+    def __init__(self, bandT: np.ndarray, shape: tuple[int, ...], lam: float, eps: float = 1e-6):
+        """``bandT`` (81, ncoef): the slot-major band of ``_accumulate_slots``."""
+        self.bandT = np.ascontiguousarray(bandT, dtype=np.float64)
         self.stencil = _penalty_stencils(shape)
         self.shape = np.asarray(shape, dtype=np.int64)
         self.lam, self.eps = float(lam), float(eps)
@@ -372,7 +357,7 @@ def _block_cg(terms: list, B: np.ndarray, rtol: float, maxiter: int, x0: np.ndar
 
 @nb.njit(cache=True)
 def _accumulate_rhs(idx, w, f, rhs):
-    """rhs[c] += w_a f for every sample's corners (the right-hand side of ``_accumulate`` alone)."""
+    """rhs[c] += w_a f for every sample's corners: the normal equations' right-hand side."""
     ns, nk = idx.shape
     for s in range(ns):
         for a in range(nk):
@@ -403,7 +388,7 @@ class WindSystem:
             _accumulate_slots(idx, w, codes, bandT)
         diag = bandT[_NormalOperator.CENTRE]
         lam = smoothness * (float(diag.mean()) if diag.size and diag.mean() > 0 else 1.0)
-        self.normal = _NormalOperator(None, self.shape, lam, bandT=bandT)
+        self.normal = _NormalOperator(bandT, self.shape, lam)
 
     def _weights(self, j: int):
         idx, w = self.template.weights(self.X[j - 1], (j - 1) * self.dt)

@@ -66,7 +66,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .forces import _CHUNKS, _block, _drag_pairs, accelerations, density, has_drag, xsph_correction
+from .forces import _CHUNKS, _block, _drag_pairs, _drag_select_block, accelerations, density, has_drag, xsph_correction
 from .kernels import grad_factor, w_scalar
 from .model import SPHParams
 from .neighbours import neighbour_pairs
@@ -313,29 +313,6 @@ def _accel_bwd(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta, 
             grho[i] = s + gp * _tait_dq(rho[i], rho0, p0, gamma)
 
 
-@njit(cache=True)
-def _drag_select_block(kind, pi, pj, kd, k0, k1, o, g):
-    """The object-gas drag pairs among pairs ``k0..k1-1``, in order, written to
-    ``o[k0:], g[k0:]`` as in :func:`featherfall.sph.forces._drag_pairs`; returns their count."""
-    c = k0
-    for k in range(k0, k1):
-        i = pi[k]
-        j = pj[k]
-        ki = kind[i]
-        kj = kind[j]
-        if kj == 0 and ki > 0:
-            if kd[ki] > 0.0:
-                o[c] = i
-                g[c] = j
-                c += 1
-        elif ki == 0 and kj > 0:
-            if kd[kj] > 0.0:
-                o[c] = j
-                g[c] = i
-                c += 1
-    return c - k0
-
-
 @njit(parallel=True, cache=True)
 def _drag_pairs_blocked(kind, pi, pj, kd):
     """:func:`featherfall.sph.forces._drag_pairs` (the same arrays, in the same order) with
@@ -443,6 +420,21 @@ def _drag_bwd_objects(v, kind, kd, ga, S, U, B, F, u, gU, gSd, gv):
         gU[i, 2] = g2 / si
 
 
+@njit(cache=True, inline="always")
+def _drag_pair_term(x, v, m, i, j, h, ga, S, F, u, gU, gSd):
+    """The position cotangent ``f d`` of drag pair (object i, gas j), d = x_i − x_j (+ at the
+    object particle, − at the gas one)."""
+    d0 = x[i, 0] - x[j, 0]
+    d1 = x[i, 1] - x[j, 1]
+    d2 = x[i, 2] - x[j, 2]
+    r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    gwk = gSd[i] - m[i] / m[j] * (ga[j, 0] * F[i, 0] + ga[j, 1] * F[i, 1] + ga[j, 2] * F[i, 2]) / S[i]
+    for c in range(3):
+        gwk += gU[i, c] * (v[j, c] - u[i, c])
+    f = gwk * grad_factor(r, h)
+    return f * d0, f * d1, f * d2
+
+
 @njit(cache=True)
 def _drag_bwd_scatter(x, v, m, po, pg, h, ga, W, S, F, u, gU, gSd, gx, gv):
     """Every drag pair in one pass: its position and gas-velocity cotangents, added to ``gx``, ``gv``."""
@@ -451,43 +443,26 @@ def _drag_bwd_scatter(x, v, m, po, pg, h, ga, W, S, F, u, gU, gSd, gx, gv):
         j = pg[k]
         if S[i] <= 0.0:
             continue
-        d0 = x[i, 0] - x[j, 0]
-        d1 = x[i, 1] - x[j, 1]
-        d2 = x[i, 2] - x[j, 2]
-        r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        gwk = gSd[i] - m[i] / m[j] * (ga[j, 0] * F[i, 0] + ga[j, 1] * F[i, 1] + ga[j, 2] * F[i, 2]) / S[i]
+        q0, q1, q2 = _drag_pair_term(x, v, m, i, j, h, ga, S, F, u, gU, gSd)
         for c in range(3):
-            gwk += gU[i, c] * (v[j, c] - u[i, c])
             gv[j, c] += W[k] * gU[i, c]
-        f = gwk * grad_factor(r, h)
-        gx[i, 0] += f * d0
-        gx[i, 1] += f * d1
-        gx[i, 2] += f * d2
-        gx[j, 0] -= f * d0
-        gx[j, 1] -= f * d1
-        gx[j, 2] -= f * d2
+        gx[i, 0] += q0
+        gx[i, 1] += q1
+        gx[i, 2] += q2
+        gx[j, 0] -= q0
+        gx[j, 1] -= q1
+        gx[j, 2] -= q2
 
 
 @njit(cache=True)
 def _drag_pair_terms(x, v, m, po, pg, h, ga, S, F, u, gU, gSd, k0, k1, Q):
-    """``Q[k] = f d`` of drag pairs ``k0..k1-1`` (the position cotangent of
-    :func:`_drag_bwd_scatter`, +Q at the object particle, -Q at the gas one)."""
+    """``Q[k]`` = :func:`_drag_pair_term` of drag pairs ``k0..k1-1``."""
     for k in range(k0, k1):
         i = po[k]
         j = pg[k]
         if S[i] <= 0.0:
             continue
-        d0 = x[i, 0] - x[j, 0]
-        d1 = x[i, 1] - x[j, 1]
-        d2 = x[i, 2] - x[j, 2]
-        r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        gwk = gSd[i] - m[i] / m[j] * (ga[j, 0] * F[i, 0] + ga[j, 1] * F[i, 1] + ga[j, 2] * F[i, 2]) / S[i]
-        for c in range(3):
-            gwk += gU[i, c] * (v[j, c] - u[i, c])
-        f = gwk * grad_factor(r, h)
-        Q[k, 0] = f * d0
-        Q[k, 1] = f * d1
-        Q[k, 2] = f * d2
+        Q[k, 0], Q[k, 1], Q[k, 2] = _drag_pair_term(x, v, m, i, j, h, ga, S, F, u, gU, gSd)
 
 
 @njit(cache=True)

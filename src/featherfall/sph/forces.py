@@ -175,13 +175,11 @@ def _accel(x, v, m, rho, kind, pi, pj, h, rho0, p0, gamma, c0, alpha, beta):
 
 
 @njit(cache=True)
-def _drag_pairs(kind, pi, pj, kd):
-    """Object-gas pairs with drag: ``(o, g)`` int64, the object and gas index of each."""
-    npairs = pi.shape[0]
-    o = np.empty(npairs, dtype=np.int64)
-    g = np.empty(npairs, dtype=np.int64)
-    c = 0
-    for k in range(npairs):
+def _drag_select_block(kind, pi, pj, kd, k0, k1, o, g):
+    """The object-gas pairs with drag among pairs ``k0..k1-1``, in order, written to
+    ``o[k0:], g[k0:]`` (the object and gas index of each); returns their count."""
+    c = k0
+    for k in range(k0, k1):
         i = pi[k]
         j = pj[k]
         ki = kind[i]
@@ -196,6 +194,16 @@ def _drag_pairs(kind, pi, pj, kd):
                 o[c] = j
                 g[c] = i
                 c += 1
+    return c - k0
+
+
+@njit(cache=True)
+def _drag_pairs(kind, pi, pj, kd):
+    """Object-gas pairs with drag: ``(o, g)`` int64, the object and gas index of each."""
+    npairs = pi.shape[0]
+    o = np.empty(npairs, dtype=np.int64)
+    g = np.empty(npairs, dtype=np.int64)
+    c = _drag_select_block(kind, pi, pj, kd, 0, npairs, o, g)
     return o[:c].copy(), g[:c].copy()
 
 

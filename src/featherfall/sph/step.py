@@ -107,96 +107,74 @@ def _mirror_ghosts_reference(x, box, reach):
     return np.concatenate(xs), np.concatenate(srcs), np.concatenate(flips)
 
 
+def _image_tables():
+    """For each near-wall code ``m0 + 4 m1 + 16 m2`` (per axis bit 0 near lo, bit 1 near hi):
+    how many wall combinations it has images for and which (ascending), and each combination's
+    sides (−1 lo, 0 none, 1 hi) per axis."""
+    sides = np.array([[c // 9 - 1, (c // 3) % 3 - 1, c % 3 - 1] for c in range(27)], dtype=np.int64)
+    count = np.zeros(64, dtype=np.int64)
+    table = np.zeros((64, 27), dtype=np.int64)
+    for code in range(64):
+        masks = (code & 3, (code >> 2) & 3, (code >> 4) & 3)
+        for c in range(27):
+            if c != 13 and all(sd == 0 or (sd == -1 and m & 1) or (sd == 1 and m & 2)
+                               for sd, m in zip(sides[c], masks)):
+                table[code, count[code]] = c
+                count[code] += 1
+    return count, table, sides
+
+
+_IMAGE_COUNT, _IMAGE_TABLE, _IMAGE_SIDES = _image_tables()
+
+
 @njit(cache=True)
-def _ghost_list(x, lo, hi, reach):
+def _ghost_list(x, lo, hi, reach, ncomb, table, sides):
     """Mirror images of :func:`mirror_ghosts` in its order: for each wall combination of
     ``_COMBOS`` (``itertools.product((-1, 0, 1), repeat=3)`` without ``(0, 0, 0)``, index
-    ``9 (s0 + 1) + 3 (s1 + 1) + s2 + 1`` skipping 13) the particles near all its walls, by
-    ascending index. Returns ``(src (g,), flip (g,3), b (g,3), xg (g,3))`` with
-    ``xg = 2 w - x_src`` on the flipped axes (``b = 2 w`` there, 0 elsewhere)."""
+    ``c = 9 (s0 + 1) + 3 (s1 + 1) + s2 + 1`` skipping 13) the particles near all its walls, by
+    ascending index (a counting sort by combination; ``_image_tables`` lists each particle's
+    combinations). Returns ``(src (g,), flip (g,3), b (g,3), xg (g,3))`` with ``xg = 2 w - x_src``
+    on the flipped axes (``b = 2 w`` there, 0 elsewhere)."""
     n = x.shape[0]
-    near = np.zeros((n, 3), dtype=np.int8)  # bit 0: near lo, bit 1: near hi
+    code = np.zeros(n, dtype=np.int64)
     count = np.zeros(27, dtype=np.int64)
     for i in range(n):
-        m0 = 0
-        m1 = 0
-        m2 = 0
-        if (x[i, 0] - lo[0]) < reach:
-            m0 |= 1
-        if (hi[0] - x[i, 0]) < reach:
-            m0 |= 2
-        if (x[i, 1] - lo[1]) < reach:
-            m1 |= 1
-        if (hi[1] - x[i, 1]) < reach:
-            m1 |= 2
-        if (x[i, 2] - lo[2]) < reach:
-            m2 |= 1
-        if (hi[2] - x[i, 2]) < reach:
-            m2 |= 2
-        near[i, 0] = m0
-        near[i, 1] = m1
-        near[i, 2] = m2
-        if m0 == 0 and m1 == 0 and m2 == 0:
-            continue
-        for s0 in range(-1, 2):
-            if (s0 == -1 and not (m0 & 1)) or (s0 == 1 and not (m0 & 2)):
-                continue
-            for s1 in range(-1, 2):
-                if (s1 == -1 and not (m1 & 1)) or (s1 == 1 and not (m1 & 2)):
-                    continue
-                for s2 in range(-1, 2):
-                    if (s2 == -1 and not (m2 & 1)) or (s2 == 1 and not (m2 & 2)):
-                        continue
-                    c = 9 * (s0 + 1) + 3 * (s1 + 1) + s2 + 1
-                    if c != 13:
-                        count[c] += 1
+        k = 0
+        for a in range(3):
+            if (x[i, a] - lo[a]) < reach:
+                k |= 1 << (2 * a)
+            if (hi[a] - x[i, a]) < reach:
+                k |= 2 << (2 * a)
+        code[i] = k
+        for t in range(ncomb[k]):
+            count[table[k, t]] += 1
     pos = np.zeros(27, dtype=np.int64)
     g = 0
     for c in range(27):
         pos[c] = g
-        if c != 13:
-            g += count[c]
+        g += count[c]
     src = np.empty(g, dtype=np.int64)
     flip = np.empty((g, 3))
     b = np.empty((g, 3))
     xg = np.empty((g, 3))
     for i in range(n):
-        m0 = near[i, 0]
-        m1 = near[i, 1]
-        m2 = near[i, 2]
-        if m0 == 0 and m1 == 0 and m2 == 0:
-            continue
-        for s0 in range(-1, 2):
-            if (s0 == -1 and not (m0 & 1)) or (s0 == 1 and not (m0 & 2)):
-                continue
-            for s1 in range(-1, 2):
-                if (s1 == -1 and not (m1 & 1)) or (s1 == 1 and not (m1 & 2)):
-                    continue
-                for s2 in range(-1, 2):
-                    if (s2 == -1 and not (m2 & 1)) or (s2 == 1 and not (m2 & 2)):
-                        continue
-                    c = 9 * (s0 + 1) + 3 * (s1 + 1) + s2 + 1
-                    if c == 13:
-                        continue
-                    k = pos[c]
-                    pos[c] = k + 1
-                    src[k] = i
-                    for a in range(3):
-                        s = s0 if a == 0 else (s1 if a == 1 else s2)
-                        if s == -1:
-                            w2 = 2.0 * lo[a]
-                            xg[k, a] = w2 - x[i, a]
-                            flip[k, a] = -1.0
-                            b[k, a] = w2
-                        elif s == 1:
-                            w2 = 2.0 * hi[a]
-                            xg[k, a] = w2 - x[i, a]
-                            flip[k, a] = -1.0
-                            b[k, a] = w2
-                        else:
-                            xg[k, a] = x[i, a]
-                            flip[k, a] = 1.0
-                            b[k, a] = 0.0
+        k = code[i]
+        for t in range(ncomb[k]):
+            c = table[k, t]
+            q = pos[c]
+            pos[c] = q + 1
+            src[q] = i
+            for a in range(3):
+                s = sides[c, a]
+                if s == 0:
+                    xg[q, a] = x[i, a]
+                    flip[q, a] = 1.0
+                    b[q, a] = 0.0
+                else:
+                    w2 = 2.0 * (lo[a] if s == -1 else hi[a])
+                    xg[q, a] = w2 - x[i, a]
+                    flip[q, a] = -1.0
+                    b[q, a] = w2
     return src, flip, b, xg
 
 
@@ -208,7 +186,8 @@ def _wall_images(x, box, reach):
     """``(src, flip, b, xg)`` of the mirror images of ``x`` near the walls of ``box`` (the
     order of :func:`mirror_ghosts`; ``xg = x[src] * flip + b`` bit for bit)."""
     lo, hi = _box_arrays(box)
-    return _ghost_list(np.ascontiguousarray(x, dtype=np.float64), lo, hi, float(reach))
+    return _ghost_list(np.ascontiguousarray(x, dtype=np.float64), lo, hi, float(reach), _IMAGE_COUNT, _IMAGE_TABLE,
+                       _IMAGE_SIDES)
 
 
 def mirror_ghosts(x, box, reach):
