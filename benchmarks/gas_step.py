@@ -125,8 +125,10 @@ def bench_featherfall(res, steps, advection="semi-lagrangian", obstacles=False):
 
 def _floor_kernel():
     """The advection floor: each MAC component gathered once per face (trilinear, the same
-    ``interp_flat`` the advection uses) at the face moved by a fixed fraction of a cell, written
-    to ``out``: the loads and interpolation any semi-Lagrangian step needs, nothing else."""
+    ``interp_flat`` the advection uses, branch-free and vectorised like it) at the face moved by a
+    fixed fraction of a cell, written to ``out``: the loads and interpolation any semi-Lagrangian
+    step needs, nothing else.  An RK2 trace needs at least four such gathers per face (the three
+    velocity components at the midpoint, then the component itself)."""
     from numba import njit, prange
 
     from featherfall.gas.interp import interp_flat
@@ -143,6 +145,30 @@ def _floor_kernel():
     return gather
 
 
+def _issue_floor_kernel():
+    """The issue's floor ("a trilinear gather of u, v, w and a scalar"): per face of a component,
+    the velocity (u, v, w, each gathered trilinearly) at the face moved by a fixed fraction of a
+    cell and the component itself gathered there -- what a semi-Lagrangian step with a
+    first-order trace loads and interpolates; the velocity enters the result (times 0) so that
+    it is not optimised away."""
+    from numba import njit, prange
+
+    from featherfall.gas.interp import interp_flat, velocity_flat
+
+    @njit(parallel=True, cache=False)
+    def gather(q, u, v, w, ox, oy, oz, out, dx, dy, dz):
+        n0, n1, n2 = q.shape
+        nx, ny, nz = u.shape[0] - 1, v.shape[1] - 1, w.shape[2] - 1
+        qf, uf, vf, wf = q.reshape(-1), u.reshape(-1), v.reshape(-1), w.reshape(-1)
+        for i in prange(n0):
+            for j in range(n1):
+                for k in range(n2):
+                    a, b, c = velocity_flat(uf, vf, wf, nx, ny, nz, i + ox - dx, j + oy - dy, k + oz - dz)
+                    out[i, j, k] = interp_flat(qf, n0, n1, n2, i - dx, j - dy, k - dz) + 0.0 * (a + b + c)
+
+    return gather
+
+
 def bench_advection_floor(res, steps):
     """Semi-Lagrangian self-advection (RK2) of a 64^3 field against its floor, in one run."""
     from featherfall.gas import GasSimulator, GridSpec
@@ -155,6 +181,8 @@ def bench_advection_floor(res, steps):
     outs = [np.zeros_like(a) for a in (u, v, w)]
     work = AdvectionWorkspace([a.shape for a in (u, v, w)], "semi-lagrangian")
     gather = _floor_kernel()
+    gather_issue = _issue_floor_kernel()
+    offsets = ((0.0, 0.5, 0.5), (0.5, 0.0, 0.5), (0.5, 0.5, 0.0))
 
     def adv():
         advect_velocity(u, v, w, DT, g.dx, outs, work)
@@ -163,20 +191,30 @@ def bench_advection_floor(res, steps):
         for a, o in zip((u, v, w), outs):
             gather(a, o, 0.37, 0.21, 0.13)
 
+    def floor_issue():
+        for a, o, off in zip((u, v, w), outs, offsets):
+            gather_issue(a, u, v, w, *off, o, 0.37, 0.21, 0.13)
+
     adv()
     floor()  # compile and warm
-    t_adv, t_floor = [], []
-    for _ in range(steps):  # interleaved, so that both see the same machine
+    floor_issue()
+    t_adv, t_floor, t_issue = [], [], []
+    for _ in range(steps):  # interleaved, so that all see the same machine
         t = time.perf_counter()
         adv()
         t_adv.append(time.perf_counter() - t)
         t = time.perf_counter()
         floor()
         t_floor.append(time.perf_counter() - t)
-    a, f = statistics.median(t_adv), statistics.median(t_floor)
+        t = time.perf_counter()
+        floor_issue()
+        t_issue.append(time.perf_counter() - t)
+    a, f, fi = statistics.median(t_adv), statistics.median(t_floor), statistics.median(t_issue)
     return {"case": "advection_vs_floor", "res": res, "steps": steps, "advection_seconds_median": a,
             "floor_seconds_median": f, "ratio_to_floor": a / f,
-            "floor": "one trilinear gather per face of each component (u, v, w)"}
+            "floor": "one trilinear gather per face of each component (u, v, w)",
+            "issue_floor_seconds_median": fi, "ratio_to_issue_floor": a / fi,
+            "issue_floor": "per face: a trilinear gather of u, v, w and of the component (the issue's wording)"}
 
 
 def bench_phiflow(res, steps, rel_tol, method="scipy-CG"):

@@ -5,7 +5,8 @@ interpreter's start, the imports, loading cached compiled kernels, the work and 
 One untimed run first fills the kernel cache; the median of ``--repeats`` runs follows.
 
 ``--src DIR`` runs the package found in DIR (e.g. a checkout of an older commit) instead of the
-installed one, so that before and after are measured side by side in one session.  Prints one
+installed one.  ``--compare DIR`` times the installed package and the one in DIR alternately, run
+by run, and prints both medians and their ratio (the fair way on a noisy machine).  Prints one
 JSON line per case.
 """
 
@@ -45,7 +46,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--src", type=Path, default=None, help="run the featherfall package under this folder")
     ap.add_argument("--label", default="current")
+    ap.add_argument("--compare", type=Path, default=None,
+                    help="also time the package under this folder, alternating run by run")
     a = ap.parse_args()
+    if a.compare is not None:
+        return compare(a.compare, a.repeats)
     env = dict(os.environ)
     if a.src is not None:
         env["PYTHONPATH"] = str(a.src.resolve()) + os.pathsep + env.get("PYTHONPATH", "")
@@ -69,6 +74,25 @@ def main() -> None:
         print(json.dumps({"case": "startup_import_cli", "label": a.label, "seconds_median": statistics.median(t_import)}))
         print(json.dumps({"case": "startup_import_planning", "label": a.label,
                           "seconds_median": statistics.median(t_plan)}))
+
+
+def compare(src: Path, repeats: int) -> None:
+    """Each case run by the installed package and by the one under ``src``, alternately."""
+    env_now = dict(os.environ)
+    env_then = dict(os.environ)
+    env_then["PYTHONPATH"] = str(src.resolve()) + os.pathsep + env_then.get("PYTHONPATH", "")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, args in _cases(Path(tmp)).items():
+            _run(args, env_now)   # fill both kernel caches (and the reference cache)
+            _run(args, env_then)
+            now, then = [], []
+            for _ in range(repeats):
+                now.append(_run(args, env_now))
+                then.append(_run(args, env_then))
+            m_now, m_then = statistics.median(now), statistics.median(then)
+            print(json.dumps({"case": f"startup_{name}", "now_median": m_now, "then_median": m_then,
+                              "now_min": min(now), "then_min": min(then), "ratio_now_to_then": m_now / m_then,
+                              "repeats": repeats, "then_src": str(src)}), flush=True)
 
 
 if __name__ == "__main__":

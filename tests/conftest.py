@@ -33,6 +33,21 @@ def feather_scene(name, frames, starts, constraints="", obstacles="", seed=1):
             + objs + constraints + obstacles)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _private_cache(tmp_path_factory):
+    """Database references measured by the tests are kept in the session's own folder, not in
+    the user's cache (subprocesses inherit the variable)."""
+    import os
+
+    old = os.environ.get("FEATHERFALL_CACHE_DIR")
+    os.environ["FEATHERFALL_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    if old is None:
+        os.environ.pop("FEATHERFALL_CACHE_DIR", None)
+    else:
+        os.environ["FEATHERFALL_CACHE_DIR"] = old
+
+
 @pytest.fixture(scope="session")
 def tiny_db(tmp_path_factory):
     """A tiny database built once per test session, in process."""

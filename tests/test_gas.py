@@ -454,3 +454,194 @@ def test_time_advances_and_projection_record():
     sim.step()
     assert sim.t == pytest.approx(0.1)
     assert set(sim.last_projection) == {"method", "iterations", "residual"}
+
+
+# ------------------------------------------- 9. the backtrace's collocated velocity
+def _mac_faces_of(fn, res):
+    """MAC components of fn at face centres (index units), walls included."""
+    out = []
+    for axis in range(3):
+        shape = [r for r in res]
+        shape[axis] += 1
+        off = np.full(3, 0.5)
+        off[axis] = 0.0
+        idx = np.stack(np.meshgrid(*[np.arange(m) for m in shape], indexing="ij"), -1) + off
+        out.append(np.ascontiguousarray(fn(idx.reshape(-1, 3))[:, axis].reshape(shape)))
+    return out
+
+
+def test_collocated_velocity_is_exact_inside_and_reflects_the_normal_component_at_walls():
+    from featherfall.gas.advect import collocate_velocity
+
+    rng = np.random.default_rng(11)
+    res = (7, 6, 5)
+    M, c0 = rng.normal(size=(3, 3)), rng.normal(size=3)
+    lin = lambda p: c0 + p @ M.T
+    u, v, w = _mac_faces_of(lin, res)
+    vel = np.empty((3,) + tuple(r + 2 for r in res))
+    collocate_velocity(u, v, w, vel)
+    centres = np.stack(np.meshgrid(*[np.arange(r) + 0.5 for r in res], indexing="ij"), -1)
+    exact = lin(centres.reshape(-1, 3)).reshape(centres.shape)
+    for a in range(3):
+        np.testing.assert_allclose(vel[a, 1:-1, 1:-1, 1:-1], exact[..., a], rtol=0, atol=1e-12)
+    # the normal component in a ghost cell continues the field linearly through the wall face
+    # (so a linear field stays exact across the wall) ...
+    ghost_lo = lin(centres[0].reshape(-1, 3) - [1.0, 0, 0]).reshape(centres[0].shape)
+    np.testing.assert_allclose(vel[0, 0, 1:-1, 1:-1], ghost_lo[..., 0], rtol=0, atol=1e-12)
+    # ... and the tangential ones copy the cell beside the wall
+    np.testing.assert_array_equal(vel[1, 0, 1:-1, 1:-1], vel[1, 1, 1:-1, 1:-1])
+    np.testing.assert_array_equal(vel[2, -1, 1:-1, 1:-1], vel[2, -2, 1:-1, 1:-1])
+    # with the wall faces at rest, the normal velocity sampled on the wall is zero
+    u[0] = 0.0
+    collocate_velocity(u, v, w, vel)
+    np.testing.assert_allclose(0.5 * (vel[0, 0] + vel[0, 1]), 0.0, atol=1e-15)
+
+
+def _trilinear_clamped(q, f):
+    """Slow reference: trilinear value of q at fractional index f (3,), clamped to the array."""
+    f = np.clip(np.asarray(f, float), 0, np.array(q.shape) - 1)
+    i0 = np.minimum(np.floor(f).astype(int), np.maximum(np.array(q.shape) - 2, 0))
+    t = f - i0
+    val = 0.0
+    for corner in np.ndindex(2, 2, 2):
+        idx = np.minimum(i0 + corner, np.array(q.shape) - 1)
+        wgt = np.prod([t[a] if corner[a] else 1 - t[a] for a in range(3)])
+        val += wgt * q[tuple(idx)]
+    return val
+
+
+def _reference_advection(u, v, w, c, scheme):
+    """The documented scheme written out face by face with NumPy (slow, independent of the
+    kernels): the face's velocity (own component, others averaged over its two cells), an RK2
+    midpoint sampled from the cell-centred field with reflected/copied ghosts, the departure
+    point clamped to the box, and a clamped trilinear sample; MacCormack on top."""
+    nx, ny, nz = u.shape[0] - 1, v.shape[1] - 1, w.shape[2] - 1
+    n = np.array([nx, ny, nz])
+    comps = (u, v, w)
+    cells = [0.5 * (u[1:] + u[:-1]), 0.5 * (v[:, 1:] + v[:, :-1]), 0.5 * (w[:, :, 1:] + w[:, :, :-1])]
+    ghosted = []
+    for a in range(3):
+        # tangential neighbours copied (edge padding); across the component's own walls the
+        # cell value reflected through the wall face: 2 u_wall - u_cell
+        g = np.pad(cells[a], 1, mode="edge")
+        for side, face in ((0, 0), (-1, -1)):
+            wall = np.take(comps[a], face, axis=a)
+            ghost = np.pad(2 * wall - np.take(cells[a], side, axis=a), 1, mode="edge")
+            idx = [slice(None)] * 3
+            idx[a] = side
+            g[tuple(idx)] = ghost
+        ghosted.append(g)
+
+    def sample(p):
+        p = np.clip(p, 0, n) + 0.5
+        return np.array([_trilinear_clamped(ghosted[a], p) for a in range(3)])
+
+    def advect(q, axis, cc):
+        off = np.full(3, 0.5)
+        off[axis] = 0.0
+        out = np.zeros_like(q)
+        for idx in np.ndindex(*q.shape):
+            if idx[axis] == 0 or idx[axis] == q.shape[axis] - 1:
+                continue
+            vel = np.empty(3)
+            for b in range(3):
+                if b == axis:
+                    vel[b] = comps[b][idx]
+                else:
+                    hi = np.array(idx) + 1
+                    lo = hi.copy()
+                    lo[axis] -= 1
+                    vel[b] = 0.5 * (ghosted[b][tuple(lo)] + ghosted[b][tuple(hi)])
+            p = np.array(idx) + off
+            mid = sample(p - 0.5 * cc * vel)
+            dep = np.clip(p - cc * mid, 0, n)
+            out[idx] = _trilinear_clamped(q, dep - off)
+        return out
+
+    outs = []
+    for axis in range(3):
+        hat = advect(comps[axis], axis, c)
+        if scheme == "maccormack":
+            back = advect(hat, axis, -c)
+            cor = hat + 0.5 * (comps[axis] - back)
+            # fall back where the correction leaves the forward stencil's range
+            lo_, hi_ = np.zeros_like(hat), np.zeros_like(hat)
+            off = np.full(3, 0.5)
+            off[axis] = 0.0
+            for idx in np.ndindex(*hat.shape):
+                if idx[axis] == 0 or idx[axis] == hat.shape[axis] - 1:
+                    continue
+                # the stencil of the forward sample: recompute the departure point
+                vel = np.empty(3)
+                for b in range(3):
+                    if b == axis:
+                        vel[b] = comps[b][idx]
+                    else:
+                        hi = np.array(idx) + 1
+                        lo = hi.copy()
+                        lo[axis] -= 1
+                        vel[b] = 0.5 * (ghosted[b][tuple(lo)] + ghosted[b][tuple(hi)])
+                p = np.array(idx) + off
+                dep = np.clip(p - c * sample(p - 0.5 * c * vel), 0, n) - off
+                f = np.clip(dep, 0, np.array(hat.shape) - 1)
+                i0 = np.minimum(np.floor(f).astype(int), np.array(hat.shape) - 2)
+                st = [comps[axis][tuple(np.minimum(i0 + k, np.array(hat.shape) - 1))]
+                      for k in np.ndindex(2, 2, 2)]
+                lo_[idx], hi_[idx] = min(st), max(st)
+            keep = (cor < lo_) | (cor > hi_)
+            cor[keep] = hat[keep]
+            for idx in np.ndindex(*hat.shape):
+                if idx[axis] == 0 or idx[axis] == hat.shape[axis] - 1:
+                    cor[idx] = 0.0
+            hat = cor
+        outs.append(hat)
+    return outs
+
+
+@pytest.mark.parametrize("scheme", ["semi-lagrangian", "maccormack"])
+def test_advection_matches_a_slow_reference(scheme):
+    from featherfall.gas.advect import AdvectionWorkspace, advect_velocity
+
+    res = (7, 6, 5)
+    g = GridSpec(res, (0, 0, 0), (0.7, 0.6, 0.5))
+    sim = GasSimulator(g)
+    sim.set_velocity_from_function(lambda p: 1.5 * smooth_field(p * 9.0))
+    u, v, w = sim.u, sim.v, sim.w
+    c = 1.4  # departures of more than a cell, some clamped at the walls
+    outs = [np.zeros_like(q) for q in (u, v, w)]
+    advect_velocity(u, v, w, c * g.dx, g.dx, outs, AdvectionWorkspace([q.shape for q in (u, v, w)], scheme))
+    ref = _reference_advection(u, v, w, c, scheme)
+    for got, want in zip(outs, ref):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_trilinear_sampling_of_a_one_cell_axis_and_of_nan():
+    from featherfall.gas.interp import interp_component
+
+    q = np.arange(12.0).reshape(1, 3, 4)
+    assert interp_component(q, 0.7, 1.5, 2.25) == pytest.approx(q[0, 1, 2] + 0.5 * 4 + 0.25)
+    # a NaN position gives NaN (its index is clamped into the array, not read from anywhere)
+    assert np.isnan(interp_component(np.ones((3, 3, 3)), np.nan, 1.0, 1.0))
+
+
+def test_fft_threads_follow_the_kernels_unless_set(monkeypatch):
+    import numba
+
+    from featherfall.gas import project
+
+    monkeypatch.setattr(project, "FFT_WORKERS", None)
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        assert project.fft_workers() == 1
+    finally:
+        numba.set_num_threads(before)
+    assert project.fft_workers() == before
+    monkeypatch.setattr(project, "FFT_WORKERS", 3)
+    assert project.fft_workers() == 3
+    # the solve is the same whatever the thread count
+    b = np.random.default_rng(2).normal(size=(12, 10, 8))
+    b -= b.mean()
+    x1 = DCTPoisson(b.shape, workers=1).solve(b)
+    x2 = DCTPoisson(b.shape, workers=2).solve(b.copy(), overwrite_b=True)
+    np.testing.assert_allclose(x2, x1, rtol=0, atol=1e-13)

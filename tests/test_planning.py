@@ -263,3 +263,75 @@ def test_group_coherence_reported_for_many_objects():
     assert c is not None and c["neighbours"] == 8
     assert c["mean_abs_divergence"] >= 0 and c["mean_gradient_norm"] > 0
     assert all(q["satisfied"] for q in plan.report["constraints"])
+
+
+def _numpy_extend(rrt, tree, forward, seed, seed_frame, bound, ws):
+    """The extension step written with NumPy (the formulas the compiled step replaces):
+    (node, rep, frame, R, t, end) of the branch it would add, rep = -1 when none."""
+    from featherfall.planning.extend import ROOT
+
+    d = np.sum((tree.pos[:tree.n] - seed) ** 2, axis=1) + (rrt.metres_per_frame * (tree.frame[:tree.n] - seed_frame)) ** 2
+    node = int(np.argmin(d))
+    if tree.rep[node] < 0:
+        return node, ROOT, None, None, None, None
+    reps, ends, frames, place = (rrt._forward_candidates if forward else rrt._backward_candidates)(tree, node, None)
+    ok = frames <= bound if forward else frames >= bound
+    dd = np.sum((ends - seed) ** 2, axis=1) + (rrt.metres_per_frame * (frames - seed_frame)) ** 2
+    dd[~ok] = np.inf
+    for c in np.argsort(dd, kind="stable")[: rrt.candidates_tried]:
+        if not np.isfinite(dd[c]) or (d[node] <= dd[c] and len(d) > 1):
+            break
+        R, t = place(c)
+        if ws.valid_polyline(rrt._world(reps[c], R, t)):
+            return node, int(reps[c]), float(frames[c]), R, t, ends[c]
+    return node, -1, None, None, None, None
+
+
+@pytest.mark.parametrize("forward", [True, False])
+def test_compiled_extension_step_agrees_with_the_numpy_formulas(forward):
+    from featherfall.database.store import MotionDatabase, shipped_database
+    from featherfall.geometry import Box, Workspace
+    from featherfall.planning.extend import extend_core
+    from featherfall.planning.library import SegmentLibrary
+    from featherfall.planning.rrt import StylisticRRT, _Tree
+
+    lib = SegmentLibrary.from_database(MotionDatabase.load(shipped_database("feather")))
+    rrt = StylisticRRT(lib)
+    ws = Workspace(np.zeros(3), np.full(3, 4.0), [Box((1.6, 0.0, 0.0), (1.8, 4.0, 2.5))], 0.05, 0.03)
+    rng = np.random.default_rng(7 if forward else 8)
+    root = [0.6, 3.5, 0.6] if forward else [2.8, 0.4, 3.0]
+    tree = _Tree(np.array(root), 0.0 if forward else 299.0, lib.window)
+    # grow a tree of random placements (valid or not: only the step's arithmetic is compared)
+    while tree.n < 60:
+        i = int(rng.integers(tree.n))
+        if tree.rep[i] < 0:
+            reps, ends, frames, place = (rrt._forward_candidates if forward else rrt._backward_candidates)(tree, i, rng)
+        else:
+            reps, ends, frames, place = (rrt._forward_candidates if forward else rrt._backward_candidates)(tree, i, None)
+        c = int(rng.integers(len(reps)))
+        R, t = place(c)
+        pts = rrt._world(reps[c], R, t)
+        tree.add(ends[c], frames[c], reps[c], R, t, i, pts[-lib.window:] if forward else pts[:lib.window])
+    bound = 320.0 if forward else -20.0
+    ptr, idx = rrt._succ_csr if forward else rrt._pred_csr
+    R_out, t_out, end_out = np.empty((3, 3)), np.empty(3), np.empty(3)
+    pts_out = np.empty((int(lib.lengths.max()), 3))
+    outcomes = []
+    for _ in range(300):
+        seed = rng.uniform([0.1, 0.1, 0.1], [3.9, 3.9, 3.9])
+        sf = float(rng.uniform(0, 299))
+        want = _numpy_extend(rrt, tree, forward, seed, sf, bound, ws)
+        node, rep, frame, _ = extend_core(
+            tree.pos, tree.frame, tree.rep, tree.R, tree.t, tree.n, seed, sf, rrt.metres_per_frame, forward,
+            bound, *rrt._lib_arrays, rrt._lengths, lib.window, ptr, idx, rrt._shape_ptr, rrt._shape_pts,
+            rrt.candidates_tried, max(ws.clearance / 2, 1e-3), ws.lower, ws.upper, ws.clearance,
+            ws.ground_clearance, ws._boxes, ws._cyls, R_out, t_out, end_out, pts_out)
+        assert (node, rep) == want[:2]
+        if rep >= 0:
+            assert frame == want[2]
+            np.testing.assert_allclose(R_out, want[3], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(t_out, want[4], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(end_out, want[5], rtol=0, atol=1e-12)
+        outcomes.append(rep)
+    # both outcomes exercised: a branch added (about half the seeds) and none (blocked or no progress)
+    assert any(r >= 0 for r in outcomes) and -1 in outcomes

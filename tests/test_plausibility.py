@@ -266,3 +266,43 @@ start = { position = [2.0, 3.5, 2.0] }
     r = runner.invoke(app, ["inspect", str(tmp_path / "cli"), "--json"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.output)["plan.npz"]["overall"]["airborne_frames"] == sec["overall"]["airborne_frames"]
+
+
+def test_database_reference_is_kept_on_disk_and_never_read_stale(tmp_path, monkeypatch):
+    import os
+    import shutil
+
+    from featherfall.database.store import shipped_database
+
+    db = tmp_path / "leaf.npz"
+    shutil.copy(shipped_database("leaf"), db)
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("FEATHERFALL_CACHE_DIR", str(cache))
+    pl.database_reference.cache_clear()
+    fresh = pl.database_reference(str(db))
+    files = sorted(cache.glob("reference-*.npz"))
+    assert len(files) == 1
+    pl.database_reference.cache_clear()
+    again = pl.database_reference(str(db))  # read back from the file
+    assert again.to_dict() == fresh.to_dict() and again.description == fresh.description
+    for k in ("speed", "descent", "climbing", "curvature", "acceleration"):
+        assert np.array_equal(getattr(again.samples, k), getattr(fresh.samples, k))
+    assert [p.sway for p in again.samples.parts] == [p.sway for p in fresh.samples.parts]
+    # the database changes: a new entry, not the old one
+    st = os.stat(db)
+    os.utime(db, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))
+    pl.database_reference.cache_clear()
+    pl.database_reference(str(db))
+    assert len(list(cache.glob("reference-*.npz"))) == 2
+    # a damaged entry is measured again and replaced
+    newest = max(cache.glob("reference-*.npz"), key=lambda f: f.stat().st_mtime_ns)
+    newest.write_bytes(b"not an npz")
+    pl.database_reference.cache_clear()
+    assert pl.database_reference(str(db)).to_dict() == fresh.to_dict()
+    # a cache location that cannot be a folder: measured, nothing written, no error
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    monkeypatch.setenv("FEATHERFALL_CACHE_DIR", str(blocker / "sub"))
+    pl.database_reference.cache_clear()
+    assert pl.database_reference(str(db)).to_dict() == fresh.to_dict()
+    pl.database_reference.cache_clear()

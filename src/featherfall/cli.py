@@ -242,22 +242,27 @@ def plan(
     except SceneError as exc:
         _fail(str(exc))
     _check_scheduler(scheduler)
-    try:
-        with _RichProgress() as prog:
-            prog.start(len(sc.objects), "objects planned")
-            result = plan_scene(sc, db, workers=workers, time_limit=time_limit,
-                                progress=lambda i, n: prog.advance(1), scheduler=scheduler)
-    except (DatabaseFormatError, PlanningError) as exc:
-        _fail(str(exc))
-    result.report["scene_path"] = str(scene.resolve())
-    npz, rep = write_plan(result, out)
-    if picture:
-        from .motion.plot import plot_plan
+    from contextlib import nullcontext
 
-        plot_plan(sc, result.positions, result.annotations, result.names, out / "plan.png")
-        from .motion.plausibility import write_picture
+    from .workers import BackgroundPictures
 
-        write_picture(out, sc, result.report["database"])
+    # the picture processes load matplotlib while the objects are planned
+    with BackgroundPictures() if picture else nullcontext() as pictures:
+        try:
+            with _RichProgress() as prog:
+                prog.start(len(sc.objects), "objects planned")
+                result = plan_scene(sc, db, workers=workers, time_limit=time_limit,
+                                    progress=lambda i, n: prog.advance(1), scheduler=scheduler)
+        except (DatabaseFormatError, PlanningError) as exc:
+            _fail(str(exc))
+        result.report["scene_path"] = str(scene.resolve())
+        if picture:
+            out.mkdir(parents=True, exist_ok=True)
+            pictures.start("featherfall.motion.plot:plot_plan",
+                           (sc, result.positions, result.annotations, result.names, out / "plan.png"))
+        npz, rep = write_plan(result, out)
+        if picture:  # the plausibility picture reads the plan file just written
+            pictures.draw([("featherfall.motion.plausibility:write_picture", (out, sc, result.report["database"]))])
     r = result.report
     _warn_timing(scene, r)
     typer.echo(f"wrote {npz} and {rep}: {r['objects']} objects, status {r['status']}, "

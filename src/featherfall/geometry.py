@@ -179,6 +179,33 @@ def _min_margin(points, lo, hi, clearance, ground_clearance, boxes, cyls):
     return best
 
 
+@nb.njit(cache=True)
+def _polyline_margin(p, step, lo, hi, clearance, ground_clearance, boxes, cyls):
+    """Smallest margin over a polyline sampled densely: every piece cut into the same number
+    n of equal parts, n = the largest ceil(length / step) over the pieces (at least one), the
+    samples taken in order, the last vertex too; stops at the first invalid sample."""
+    m = p.shape[0]
+    n = 1
+    for i in range(m - 1):
+        dx = p[i + 1, 0] - p[i, 0]
+        dy = p[i + 1, 1] - p[i, 1]
+        dz = p[i + 1, 2] - p[i, 2]
+        n = max(n, int(math.ceil(math.sqrt(dx * dx + dy * dy + dz * dz) / step)))
+    if n <= 1 or m == 1:
+        return _min_margin(p, lo, hi, clearance, ground_clearance, boxes, cyls)
+    best = np.inf
+    q = np.empty((n, 3))
+    for i in range(m - 1):
+        for s in range(n):
+            f = s / n
+            for a in range(3):
+                q[s, a] = p[i, a] + f * (p[i + 1, a] - p[i, a])
+        best = min(best, _min_margin(q, lo, hi, clearance, ground_clearance, boxes, cyls))
+        if best < 0.0:
+            return best
+    return min(best, _min_margin(p[m - 1:], lo, hi, clearance, ground_clearance, boxes, cyls))
+
+
 @dataclass
 class Workspace:
     """Domain, obstacles and clearance of one object (metres).
@@ -219,14 +246,9 @@ class Workspace:
     def valid_polyline(self, points: np.ndarray, max_step: float | None = None) -> bool:
         """Dense check of a polyline: every sample at most ``max_step`` apart (default
         clearance / 2) along each piece is valid."""
-        p = np.asarray(points, float)
+        p = np.ascontiguousarray(points, dtype=float)
         if len(p) == 0:
             return True
         step = max_step or max(self.clearance / 2, 1e-3)
-        seg = np.linalg.norm(np.diff(p, axis=0), axis=1) if len(p) > 1 else np.zeros(0)
-        n = int(np.max(np.ceil(seg / step))) if len(seg) else 1
-        if n > 1:
-            s = (np.arange(n) / n)[None, :, None]
-            p = np.concatenate([(p[:-1, None] + s * (p[1:] - p[:-1])[:, None]).reshape(-1, 3), p[-1:]])
-        return bool(_min_margin(np.ascontiguousarray(p), self.lower, self.upper, float(self.clearance),
-                                float(self.ground_clearance), self._boxes, self._cyls) >= 0.0)
+        return bool(_polyline_margin(p, float(step), self.lower, self.upper, float(self.clearance),
+                                     float(self.ground_clearance), self._boxes, self._cyls) >= 0.0)

@@ -10,128 +10,146 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["cell_centred_velocity", "vorticity", "confinement_force", "add_centre_force_to_faces"]
+__all__ = ["vorticity", "confinement_force", "cell_forces", "add_centre_force_to_faces"]
 
 _JIT = dict(fastmath=False, cache=True)
 
 
-@njit(parallel=True, **_JIT)
-def cell_centred_velocity(u, v, w, out):
-    """out[..., :] = average of the two faces of each component (m/s)."""
-    nx, ny, nz = out.shape[0], out.shape[1], out.shape[2]
-    for i in prange(nx):
-        for j in range(ny):
-            for k in range(nz):
-                out[i, j, k, 0] = 0.5 * (u[i, j, k] + u[i + 1, j, k])
-                out[i, j, k, 1] = 0.5 * (v[i, j, k] + v[i, j + 1, k])
-                out[i, j, k, 2] = 0.5 * (w[i, j, k] + w[i, j, k + 1])
-
-
-@njit(**_JIT)
-def _nb(i, n):
-    # neighbour indices and the distance between them (in cells) for a difference along one axis
-    lo = i - 1 if i > 0 else 0
-    hi = i + 1 if i < n - 1 else n - 1
-    return lo, hi, hi - lo
+@njit(inline="always", **_JIT)
+def _nb(i, n, dx):
+    # neighbour indices for a difference along one axis (one-sided at the walls) and the factor
+    # turning the difference of the two values into a derivative; 0 where the axis has one cell
+    lo = max(i - 1, 0)
+    hi = min(i + 1, n - 1)
+    return lo, hi, 1.0 / (max(hi - lo, 1) * dx)
 
 
 @njit(parallel=True, **_JIT)
-def vorticity(uc, dx, omega, mag):
-    """Curl of the cell-centred velocity ``uc`` (1/s) into ``omega``; its norm into ``mag``."""
-    nx, ny, nz = uc.shape[0], uc.shape[1], uc.shape[2]
+def vorticity(u, v, w, dx, omega, mag):
+    """Curl (1/s) of the cell-centred velocity into ``omega`` (3, nx, ny, nz), its norm into
+    ``mag`` (nx, ny, nz).
+
+    The cell-centred velocity (each component the mean of its two faces) is formed on the fly
+    from the MAC faces; central differences, one-sided at the box walls.  The loops have no
+    data-dependent branches and the components are stored in planes, so the compiler vectorises
+    them (an interleaved (..., 3) store kept it from doing so)."""
+    nx, ny, nz = mag.shape
     for i in prange(nx):
-        il, ih, di = _nb(i, nx)
+        il, ih, si = _nb(i, nx, dx)
         for j in range(ny):
-            jl, jh, dj = _nb(j, ny)
+            jl, jh, sj = _nb(j, ny, dx)
             for k in range(nz):
-                kl, kh, dk = _nb(k, nz)
-                dvdx = dwdx = dudy = dwdy = dudz = dvdz = 0.0
-                if di > 0:
-                    s = 1.0 / (di * dx)
-                    dvdx = (uc[ih, j, k, 1] - uc[il, j, k, 1]) * s
-                    dwdx = (uc[ih, j, k, 2] - uc[il, j, k, 2]) * s
-                if dj > 0:
-                    s = 1.0 / (dj * dx)
-                    dudy = (uc[i, jh, k, 0] - uc[i, jl, k, 0]) * s
-                    dwdy = (uc[i, jh, k, 2] - uc[i, jl, k, 2]) * s
-                if dk > 0:
-                    s = 1.0 / (dk * dx)
-                    dudz = (uc[i, j, kh, 0] - uc[i, j, kl, 0]) * s
-                    dvdz = (uc[i, j, kh, 1] - uc[i, j, kl, 1]) * s
+                kl, kh, sk = _nb(k, nz, dx)
+                dvdx = (0.5 * (v[ih, j, k] + v[ih, j + 1, k]) - 0.5 * (v[il, j, k] + v[il, j + 1, k])) * si
+                dwdx = (0.5 * (w[ih, j, k] + w[ih, j, k + 1]) - 0.5 * (w[il, j, k] + w[il, j, k + 1])) * si
+                dudy = (0.5 * (u[i, jh, k] + u[i + 1, jh, k]) - 0.5 * (u[i, jl, k] + u[i + 1, jl, k])) * sj
+                dwdy = (0.5 * (w[i, jh, k] + w[i, jh, k + 1]) - 0.5 * (w[i, jl, k] + w[i, jl, k + 1])) * sj
+                dudz = (0.5 * (u[i, j, kh] + u[i + 1, j, kh]) - 0.5 * (u[i, j, kl] + u[i + 1, j, kl])) * sk
+                dvdz = (0.5 * (v[i, j, kh] + v[i, j + 1, kh]) - 0.5 * (v[i, j, kl] + v[i, j + 1, kl])) * sk
                 ox = dwdy - dvdz
                 oy = dudz - dwdx
                 oz = dvdx - dudy
-                omega[i, j, k, 0] = ox
-                omega[i, j, k, 1] = oy
-                omega[i, j, k, 2] = oz
+                omega[0, i, j, k] = ox
+                omega[1, i, j, k] = oy
+                omega[2, i, j, k] = oz
                 mag[i, j, k] = np.sqrt(ox * ox + oy * oy + oz * oz)
 
 
+@njit(inline="always", **_JIT)
+def _confinement_at(omega, mag, s, i, j, k, nx, ny, nz):
+    # eps dx (N x omega) at cell (i, j, k), N = grad|omega| / |grad|omega||; zero where |omega|
+    # is flat.  The 1/dx of the gradient cancels in the normalisation.
+    il, ih, si = _nb(i, nx, 1.0)
+    jl, jh, sj = _nb(j, ny, 1.0)
+    kl, kh, sk = _nb(k, nz, 1.0)
+    gx = (mag[ih, j, k] - mag[il, j, k]) * si
+    gy = (mag[i, jh, k] - mag[i, jl, k]) * sj
+    gz = (mag[i, j, kh] - mag[i, j, kl]) * sk
+    gn = np.sqrt(gx * gx + gy * gy + gz * gz)
+    f = s / gn if gn > 1e-300 else 0.0
+    nxv = gx * f
+    nyv = gy * f
+    nzv = gz * f
+    ox = omega[0, i, j, k]
+    oy = omega[1, i, j, k]
+    oz = omega[2, i, j, k]
+    return nyv * oz - nzv * oy, nzv * ox - nxv * oz, nxv * oy - nyv * ox
+
+
 @njit(parallel=True, **_JIT)
-def _confine_from_vorticity(omega, mag, dx, eps, fluid, has_solid, user, has_user, out):
+def _confine(omega, mag, s, user, out):
+    # confinement plus the user force (nx, ny, nz, 3) into ``out`` (3, nx, ny, nz); all fluid
     nx, ny, nz = mag.shape
     for i in prange(nx):
-        il, ih, di = _nb(i, nx)
         for j in range(ny):
-            jl, jh, dj = _nb(j, ny)
             for k in range(nz):
-                kl, kh, dk = _nb(k, nz)
-                fx = fy = fz = 0.0
-                if eps != 0.0 and (not has_solid or fluid[i, j, k]):
-                    # grad |omega|; the 1/dx factor cancels in the normalisation
-                    gx = (mag[ih, j, k] - mag[il, j, k]) / di if di > 0 else 0.0
-                    gy = (mag[i, jh, k] - mag[i, jl, k]) / dj if dj > 0 else 0.0
-                    gz = (mag[i, j, kh] - mag[i, j, kl]) / dk if dk > 0 else 0.0
-                    gn = np.sqrt(gx * gx + gy * gy + gz * gz)
-                    if gn > 1e-300:
-                        nxv = gx / gn
-                        nyv = gy / gn
-                        nzv = gz / gn
-                        ox = omega[i, j, k, 0]
-                        oy = omega[i, j, k, 1]
-                        oz = omega[i, j, k, 2]
-                        s = eps * dx
-                        fx = s * (nyv * oz - nzv * oy)
-                        fy = s * (nzv * ox - nxv * oz)
-                        fz = s * (nxv * oy - nyv * ox)
-                if has_user:
-                    fx += user[i, j, k, 0]
-                    fy += user[i, j, k, 1]
-                    fz += user[i, j, k, 2]
-                out[i, j, k, 0] = fx
-                out[i, j, k, 1] = fy
-                out[i, j, k, 2] = fz
+                fx, fy, fz = _confinement_at(omega, mag, s, i, j, k, nx, ny, nz)
+                out[0, i, j, k] = fx + user[i, j, k, 0]
+                out[1, i, j, k] = fy + user[i, j, k, 1]
+                out[2, i, j, k] = fz + user[i, j, k, 2]
+
+
+@njit(parallel=True, **_JIT)
+def _confine_solid(omega, mag, s, fluid, user, out):
+    # the same with obstacles: no confinement in solid cells
+    nx, ny, nz = mag.shape
+    for i in prange(nx):
+        for j in range(ny):
+            for k in range(nz):
+                fx, fy, fz = _confinement_at(omega, mag, s, i, j, k, nx, ny, nz)
+                keep = 1.0 if fluid[i, j, k] else 0.0
+                out[0, i, j, k] = keep * fx + user[i, j, k, 0]
+                out[1, i, j, k] = keep * fy + user[i, j, k, 1]
+                out[2, i, j, k] = keep * fz + user[i, j, k, 2]
 
 
 class ConfinementWorkspace:
+    """Buffers of the force computation, allocated once: vorticity and force in planes
+    (3, nx, ny, nz), and zeros standing in for an absent user force."""
+
     def __init__(self, res):
         nx, ny, nz = res
-        self.uc = np.zeros((nx, ny, nz, 3))
-        self.omega = np.zeros((nx, ny, nz, 3))
+        self.omega = np.zeros((3, nx, ny, nz))
         self.mag = np.zeros((nx, ny, nz))
-        self.force = np.zeros((nx, ny, nz, 3))
-        self.no_user = np.zeros((1, 1, 1, 3))
-        self.no_mask = np.zeros((1, 1, 1), dtype=np.bool_)
+        self.force = np.zeros((3, nx, ny, nz))
+        self._zero_user = None
+
+    def zero_user(self):
+        if self._zero_user is None:
+            self._zero_user = np.zeros(self.mag.shape + (3,))
+        return self._zero_user
+
+
+def cell_forces(work, u, v, w, dx, eps, fluid=None, user_force=None):
+    """eps dx (N x omega) plus ``user_force`` ((nx, ny, nz, 3) or None), m/s^2, into
+    ``work.force`` (3, nx, ny, nz), which it returns; ``fluid``: a cell mask where obstacles
+    stand (no confinement in solid cells), None for none."""
+    if eps != 0.0:
+        vorticity(u, v, w, dx, work.omega, work.mag)
+    else:
+        work.omega[...] = 0.0
+        work.mag[...] = 0.0
+    user = work.zero_user() if user_force is None else user_force
+    s = float(eps) * float(dx)
+    if fluid is None:
+        _confine(work.omega, work.mag, s, user, work.force)
+    else:
+        _confine_solid(work.omega, work.mag, s, fluid, user, work.force)
+    return work.force
 
 
 def confinement_force(u, v, w, dx, eps, solid=None, user_force=None, work=None):
     """Cell-centred force (m/s^2): eps * dx * (N x omega), plus ``user_force`` if given.
 
-    Returns an (nx, ny, nz, 3) array (a workspace buffer when ``work`` is given).
-    Solid cells get no confinement force.
+    Returns a new (nx, ny, nz, 3) array.  Solid cells get no confinement force.
     """
     res = (u.shape[0] - 1, u.shape[1], u.shape[2])
     if work is None:
         work = ConfinementWorkspace(res)
-    if eps != 0.0:
-        cell_centred_velocity(u, v, w, work.uc)
-        vorticity(work.uc, dx, work.omega, work.mag)
-    has_user = user_force is not None
-    has_solid = solid is not None
-    _confine_from_vorticity(work.omega, work.mag, float(dx), float(eps),
-                            solid_fluid(solid) if has_solid else work.no_mask, has_solid,
-                            user_force if has_user else work.no_user, has_user, work.force)
-    return work.force
+    fluid = solid_fluid(solid) if solid is not None else None
+    user = None if user_force is None else np.ascontiguousarray(user_force, dtype=np.float64)
+    f = cell_forces(work, u, v, w, float(dx), float(eps), fluid, user)
+    return np.ascontiguousarray(np.moveaxis(f, 0, -1))
 
 
 def solid_fluid(solid):
@@ -140,18 +158,19 @@ def solid_fluid(solid):
 
 @njit(parallel=True, **_JIT)
 def add_centre_force_to_faces(u, v, w, f, dt):
-    """Add dt * f (cell-centred, m/s^2) to interior faces, averaging the two adjacent cells."""
-    nx, ny, nz = f.shape[0], f.shape[1], f.shape[2]
+    """Add dt * f (cell-centred, m/s^2, in planes (3, nx, ny, nz)) to interior faces, averaging
+    the two adjacent cells."""
+    nx, ny, nz = f.shape[1], f.shape[2], f.shape[3]
     h = 0.5 * dt
     for i in prange(1, nx):
         for j in range(ny):
             for k in range(nz):
-                u[i, j, k] += h * (f[i - 1, j, k, 0] + f[i, j, k, 0])
+                u[i, j, k] += h * (f[0, i - 1, j, k] + f[0, i, j, k])
     for i in prange(nx):
         for j in range(1, ny):
             for k in range(nz):
-                v[i, j, k] += h * (f[i, j - 1, k, 1] + f[i, j, k, 1])
+                v[i, j, k] += h * (f[1, i, j - 1, k] + f[1, i, j, k])
     for i in prange(nx):
         for j in range(ny):
             for k in range(1, nz):
-                w[i, j, k] += h * (f[i, j, k - 1, 2] + f[i, j, k, 2])
+                w[i, j, k] += h * (f[2, i, j, k - 1] + f[2, i, j, k])

@@ -17,27 +17,27 @@ _JIT = dict(fastmath=False, cache=True)
 
 @njit(inline="always", **_JIT)
 def _axis(f, n):
-    # clamp a fractional index to [0, n-1]; return (lower index, step to the upper one (0 or 1), weight)
-    if f <= 0.0:
-        return 0, 0, 0.0
-    if f >= n - 1.0:
-        return n - 1, 0, 0.0
-    i0 = int(f)
-    return i0, 1, f - i0
+    # clamp a fractional index to [0, n-1]; return (lower index in [0, max(n-2, 0)], weight).
+    # Written without branches (min/max only) so that loops over points vectorise; a NaN
+    # position reads index 0 (not an arbitrary address) and gives NaN.
+    g = min(max(f, 0.0), n - 1.0)
+    i0 = max(min(int(g), n - 2), 0)
+    return i0, g - i0
 
 
 @njit(inline="always", **_JIT)
 def _stencil(qf, n0, n1, n2, fx, fy, fz):
     """The 8 trilinear stencil values at fractional indices (fx, fy, fz) of a C-ordered
     (n0, n1, n2) array given flat as ``qf``, and the weights (tx, ty, tz).  Indices are
-    clamped: values extend as constants past the edges."""
-    i0, di, tx = _axis(fx, n0)
-    j0, dj, ty = _axis(fy, n1)
-    k0, dk, tz = _axis(fz, n2)
-    b = (i0 * n1 + j0) * n2 + k0
-    oi = di * n1 * n2
-    oj = dj * n2
-    c = b + dk
+    clamped: values extend as constants past the edges.  Flat indices are unsigned, so no
+    negative-index wraparound is generated; an axis of length one has no upper neighbour."""
+    i0, tx = _axis(fx, n0)
+    j0, ty = _axis(fy, n1)
+    k0, tz = _axis(fz, n2)
+    b = np.uint64((i0 * n1 + j0) * n2 + k0)
+    oi = np.uint64(n1 * n2 if n0 > 1 else 0)
+    oj = np.uint64(n2 if n1 > 1 else 0)
+    c = b + np.uint64(1 if n2 > 1 else 0)
     return (qf[b], qf[b + oi], qf[b + oj], qf[b + oi + oj],
             qf[c], qf[c + oi], qf[c + oj], qf[c + oi + oj], tx, ty, tz)
 

@@ -29,10 +29,22 @@ __all__ = [
 ]
 
 _JIT = dict(fastmath=False, cache=True)
-# scipy.fft thread count for the DCT solve.  One is the default: with two cores, extra FFT
-# threads compete with the numba worker threads and gave no speed-up at 64^3 on the
-# development machine.  Override with the FEATHERFALL_FFT_WORKERS environment variable.
-FFT_WORKERS = int(os.environ.get("FEATHERFALL_FFT_WORKERS", "1"))
+# scipy.fft thread count for the DCT solve.  By default it is Numba's thread count at the
+# time of the solve: the kernels' threads are idle while the transform runs, so the transform
+# takes the same cores (a database worker that limits Numba to one thread gets one FFT
+# thread).  The FEATHERFALL_FFT_WORKERS environment variable fixes the count instead.  (One
+# thread was the default while the kernels' threads spun for long after each parallel loop,
+# which took the second core from the transform; see BENCHMARKS.md, gas step.)
+FFT_WORKERS = int(os.environ["FEATHERFALL_FFT_WORKERS"]) if os.environ.get("FEATHERFALL_FFT_WORKERS") else None
+
+
+def fft_workers():
+    """Threads for the DCT solve: FEATHERFALL_FFT_WORKERS if set, else Numba's thread count."""
+    if FFT_WORKERS is not None:
+        return max(1, FFT_WORKERS)
+    import numba
+
+    return max(1, numba.get_num_threads())
 
 
 @njit(parallel=True, **_JIT)
@@ -64,7 +76,7 @@ class DCTPoisson:
 
     def __init__(self, res, workers=None):
         self.res = tuple(int(r) for r in res)
-        self.workers = FFT_WORKERS if workers is None else int(workers)
+        self.workers = None if workers is None else int(workers)
         mus = [4.0 * np.sin(np.pi * np.arange(n) / (2.0 * n)) ** 2 for n in self.res]
         mu = mus[0][:, None, None] + mus[1][None, :, None] + mus[2][None, None, :]
         with np.errstate(divide="ignore"):
@@ -72,10 +84,12 @@ class DCTPoisson:
         inv[0, 0, 0] = 0.0
         self.inv_mu = np.ascontiguousarray(inv)
 
-    def solve(self, b):
-        hat = scipy.fft.dctn(b, type=2, norm="ortho", workers=self.workers)
+    def solve(self, b, overwrite_b=False):
+        """The zero-mean solution; ``overwrite_b`` lets the transform reuse ``b``'s memory."""
+        workers = fft_workers() if self.workers is None else self.workers
+        hat = scipy.fft.dctn(b, type=2, norm="ortho", workers=workers, overwrite_x=overwrite_b)
         _divide_by_eigen(hat, self.inv_mu)
-        return scipy.fft.idctn(hat, type=2, norm="ortho", workers=self.workers, overwrite_x=True)
+        return scipy.fft.idctn(hat, type=2, norm="ortho", workers=workers, overwrite_x=True)
 
 
 def solve_neumann_dct(b):
@@ -84,8 +98,10 @@ def solve_neumann_dct(b):
 
 
 @njit(parallel=True, **_JIT)
-def subtract_gradient(u, v, w, psi, uo, vo, wo):
-    """uo = u - grad psi on interior faces; wall faces of the normal component are zero."""
+def subtract_gradient(u, v, w, psi, uo, vo, wo, sign=1.0):
+    """uo = u - sign * grad psi on interior faces; wall faces of the normal component are zero.
+
+    ``sign = -1`` takes the solve of ``+D`` (which is ``-psi``) without negating it first."""
     nx, ny, nz = psi.shape
     for i in prange(nx + 1):
         for j in range(ny):
@@ -93,21 +109,21 @@ def subtract_gradient(u, v, w, psi, uo, vo, wo):
                 if i == 0 or i == nx:
                     uo[i, j, k] = 0.0
                 else:
-                    uo[i, j, k] = u[i, j, k] - (psi[i, j, k] - psi[i - 1, j, k])
+                    uo[i, j, k] = u[i, j, k] - sign * (psi[i, j, k] - psi[i - 1, j, k])
     for i in prange(nx):
         for j in range(ny + 1):
             for k in range(nz):
                 if j == 0 or j == ny:
                     vo[i, j, k] = 0.0
                 else:
-                    vo[i, j, k] = v[i, j, k] - (psi[i, j, k] - psi[i, j - 1, k])
+                    vo[i, j, k] = v[i, j, k] - sign * (psi[i, j, k] - psi[i, j - 1, k])
     for i in prange(nx):
         for j in range(ny):
             for k in range(nz + 1):
                 if k == 0 or k == nz:
                     wo[i, j, k] = 0.0
                 else:
-                    wo[i, j, k] = w[i, j, k] - (psi[i, j, k] - psi[i, j, k - 1])
+                    wo[i, j, k] = w[i, j, k] - sign * (psi[i, j, k] - psi[i, j, k - 1])
 
 
 @njit(parallel=True, **_JIT)

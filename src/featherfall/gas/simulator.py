@@ -7,8 +7,7 @@ import numpy as np
 from numba import njit, prange
 
 from .advect import AdvectionWorkspace, advect_velocity, check_scheme
-from .confine import ConfinementWorkspace, _confine_from_vorticity, add_centre_force_to_faces, \
-    cell_centred_velocity, vorticity
+from .confine import ConfinementWorkspace, add_centre_force_to_faces, cell_forces
 from .grid import GridSpec
 from .interp import sample_velocity
 from .project import DCTPoisson, face_open_masks, mac_divergence_sum, pcg_solve, \
@@ -56,6 +55,24 @@ def _sum_sq(q):
         for j in range(q.shape[1]):
             for k in range(q.shape[2]):
                 s += q[i, j, k] * q[i, j, k]
+        part[i] = s
+    return part.sum()
+
+
+@njit(parallel=True, **_JIT)
+def _divergence_sum_sq(u, v, w, fluid, has_solid):
+    # sum over fluid cells of the squared outgoing face flux, without storing the divergence
+    nx, ny, nz = u.shape[0] - 1, v.shape[1] - 1, w.shape[2] - 1
+    part = np.zeros(nx)
+    for i in prange(nx):
+        s = 0.0
+        for j in range(ny):
+            for k in range(nz):
+                d = (u[i + 1, j, k] - u[i, j, k] + v[i, j + 1, k] - v[i, j, k]
+                     + w[i, j, k + 1] - w[i, j, k])
+                if has_solid:
+                    d = d if fluid[i, j, k] else 0.0
+                s += d * d
         part[i] = s
     return part.sum()
 
@@ -186,19 +203,13 @@ class GasSimulator:
 
     def confinement_force(self):
         """Cell-centred confinement force (nx, ny, nz, 3), m/s^2, of the current field (a copy)."""
-        return self._forces(None).copy()
+        return np.ascontiguousarray(np.moveaxis(self._forces(None), 0, -1))
 
     # -- the step ---------------------------------------------------------
     def _forces(self, force):
-        cw = self._conf
-        eps = self.confinement
-        if eps != 0.0:
-            cell_centred_velocity(self.u, self.v, self.w, cw.uc)
-            vorticity(cw.uc, self.grid.dx, cw.omega, cw.mag)
-        has_user = force is not None
-        _confine_from_vorticity(cw.omega, cw.mag, self.grid.dx, eps, self._fluid, self._has_solid,
-                                force if has_user else cw.no_user, has_user, cw.force)
-        return cw.force
+        # confinement plus ``force`` in planes (3, nx, ny, nz), a workspace buffer
+        return cell_forces(self._conf, self.u, self.v, self.w, self.grid.dx, self.confinement,
+                           self._fluid if self._has_solid else None, force)
 
     def step(self, force=None):
         """Advance one step of ``dt``; ``force`` is None or (nx, ny, nz, 3) m/s^2 at cell centres."""
@@ -232,24 +243,21 @@ class GasSimulator:
         mac_divergence_sum(un, vn, wn, div)
         if self._has_solid:
             div[~self._fluid] = 0.0
-        b = -div
+        bn = np.sqrt(_sum_sq(div))
         if self._method == "dct":
-            psi = self._dct.solve(b)
+            # A psi = -D: the solve of D is -psi exactly (negation commutes with every
+            # rounding), so the field takes + grad(solve(D)) with no negated copy of D; the
+            # transform may overwrite D, whose norm is taken
+            phi = self._dct.solve(div, overwrite_b=True)
             iters = 1
+            subtract_gradient(un, vn, wn, phi, self.u, self.v, self.w, -1.0)
         else:
-            psi, iters, _ = pcg_solve(b, *self._open, self._fluid, self._dct, x0=self._psi,
+            psi, iters, _ = pcg_solve(-div, *self._open, self._fluid, self._dct, x0=self._psi,
                                       tol=self.pressure_tol, max_iter=self.pcg_max_iter)
             self._psi = psi
-        if self._has_solid or self._method == "pcg":
             subtract_gradient_masked(un, vn, wn, psi, *self._open, self.u, self.v, self.w)
-        else:
-            subtract_gradient(un, vn, wn, psi, self.u, self.v, self.w)
         # relative residual of the discrete divergence actually left in the field
-        bn = np.sqrt(_sum_sq(div))
-        mac_divergence_sum(self.u, self.v, self.w, div)
-        if self._has_solid:
-            div[~self._fluid] = 0.0
-        rn = np.sqrt(_sum_sq(div))
+        rn = np.sqrt(_divergence_sum_sq(self.u, self.v, self.w, self._fluid, self._has_solid))
         self.last_projection = {"method": self._method, "iterations": int(iters),
                                 "residual": float(rn / bn) if bn > 0 else 0.0}
 

@@ -10,7 +10,6 @@ turns, while objects flying apart or converging have |div| comparable to |B|.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 def local_velocity_gradients(x: np.ndarray, v: np.ndarray, k: int = 8, ridge: float = 1e-6) -> np.ndarray:
@@ -20,6 +19,8 @@ def local_velocity_gradients(x: np.ndarray, v: np.ndarray, k: int = 8, ridge: fl
     (relative to the neighbourhood's squared extent) keeps flat neighbourhoods, such as
     objects lying on the ground, solvable; directions without spread get B ≈ 0 there.
     """
+    from scipy.spatial import cKDTree  # imported here: a fifth of a second, and most commands need none
+
     n = len(x)
     k = min(k, n)
     _, idx = cKDTree(x).query(x, k=k)

@@ -47,12 +47,14 @@ least :data:`MIN_ANGULAR_SPEED` rad/s.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
+from .curves import gaussian_smooth
 from .measures import ks_statistic
 
 CLIMB_SPEED = 0.05          # m/s: moving up faster than this is climbing
@@ -131,8 +133,6 @@ def dominant_frequency(freqs: np.ndarray, power: np.ndarray) -> float | None:
 def sway_rms(positions: np.ndarray, fps: float, runs: list[tuple[int, int]]) -> float | None:
     """rms horizontal distance (m) of the path from its low-pass over runs of at least
     MIN_RUN_SECONDS (each run's linear trend removed first, then a Gaussian of SWAY_SIGMA)."""
-    from scipy.ndimage import gaussian_filter1d
-
     sq, count = 0.0, 0
     for a, b in runs:
         if b - a < MIN_RUN_SECONDS * fps:
@@ -142,7 +142,7 @@ def sway_rms(positions: np.ndarray, fps: float, runs: list[tuple[int, int]]) -> 
         A = np.stack([np.ones_like(t), t], axis=1)
         coef, *_ = np.linalg.lstsq(A, p, rcond=None)
         r = p - A @ coef
-        d = r - gaussian_filter1d(r, SWAY_SIGMA * fps, axis=0, mode="nearest")
+        d = r - gaussian_smooth(r, SWAY_SIGMA * fps, axis=0)
         sq += float(np.sum(d * d))
         count += b - a
     return float(np.sqrt(sq / count)) if count else None
@@ -283,14 +283,87 @@ def database_samples(db, max_segments: int = 2000, seed: int = 0) -> Samples:
     return Samples.pooled(items)
 
 
+_PART_ARRAYS = ("speed", "descent", "climbing", "curvature", "acceleration")
+
+
+def reference_cache_dir() -> Path:
+    """Where database references are kept between runs: FEATHERFALL_CACHE_DIR, else
+    $XDG_CACHE_HOME/featherfall, else ~/.cache/featherfall."""
+    if os.environ.get("FEATHERFALL_CACHE_DIR"):
+        return Path(os.environ["FEATHERFALL_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "featherfall"
+
+
+def _reference_key(path: str) -> str:
+    """Changes with the database file (path, size, modification time) and with the code that
+    measures it (this module and the curvature's), so a stale entry is never read."""
+    import hashlib
+
+    from ..database import segment
+
+    st = os.stat(path)
+    h = hashlib.sha256(f"{os.path.realpath(path)}|{st.st_size}|{st.st_mtime_ns}".encode())
+    for mod in (__file__, segment.__file__):
+        with open(mod, "rb") as fh:
+            h.update(fh.read())
+    return h.hexdigest()[:32]
+
+
+def _save_samples(file: Path, s: Samples, style: str) -> None:
+    """The parts of database samples (no orientations) as flat arrays with offsets, atomically."""
+    parts = s.parts
+    arrays = {k: np.concatenate([getattr(p, k) for p in parts]) if parts else np.zeros(0)
+              for k in _PART_ARRAYS}
+    arrays["climbing"] = arrays["climbing"].astype(np.uint8)
+    for k in _PART_ARRAYS:
+        arrays["n_" + k] = np.array([len(getattr(p, k)) for p in parts], np.int64)
+    arrays["by_frame"] = np.concatenate([p.climbing_by_frame for p in parts]) if parts else np.zeros(0)
+    arrays["n_by_frame"] = np.array([len(p.climbing_by_frame) for p in parts], np.int64)
+    arrays["sway"] = np.array([np.nan if p.sway is None else p.sway for p in parts])
+    arrays["style"] = np.array(style)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = file.with_name(f".{file.name}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, file)
+
+
+def _load_samples(file: Path) -> tuple[Samples, str]:
+    with np.load(file) as z:
+        cols = {k: np.split(z[k], np.cumsum(z["n_" + k])[:-1]) for k in _PART_ARRAYS}
+        by_frame = np.split(z["by_frame"], np.cumsum(z["n_by_frame"])[:-1])
+        sway, style = z["sway"], str(z["style"])
+    parts = []
+    for i in range(len(sway)):
+        p = Samples(cols["speed"][i], cols["descent"][i], cols["climbing"][i].astype(bool),
+                    cols["curvature"][i], cols["acceleration"][i], climbing_by_frame=by_frame[i])
+        p.sway = None if np.isnan(sway[i]) else float(sway[i])
+        parts.append(p)
+    return Samples.pooled(parts), style
+
+
 @lru_cache(maxsize=4)
 def database_reference(path: str) -> Reference:
-    """The database at ``path`` as a reference (cached per process)."""
-    from ..database.store import MotionDatabase
+    """The database at ``path`` as a reference: cached per process, and on disk between runs
+    (:func:`reference_cache_dir`; an unwritable or damaged cache is passed over)."""
+    s = style = None
+    try:
+        file = reference_cache_dir() / f"reference-{_reference_key(path)}.npz"
+        if file.exists():
+            s, style = _load_samples(file)
+    except (OSError, ValueError, KeyError):
+        file, s = None, None
+    if s is None:
+        from ..database.store import MotionDatabase
 
-    db = MotionDatabase.load(path)
-    s = database_samples(db)
-    return Reference("database", f"the {db.style} database's trajectories ({len(s.parts)} segments)", s,
+        db = MotionDatabase.load(path)
+        s, style = database_samples(db), db.style
+        if file is not None:
+            try:
+                _save_samples(file, s, style)
+            except OSError:
+                pass
+    return Reference("database", f"the {style} database's trajectories ({len(s.parts)} segments)", s,
                      str(path))
 
 

@@ -75,15 +75,16 @@ def plot_plan(scene: Scene, positions: np.ndarray, annotations: np.ndarray, name
             elif c.kind == "path":
                 ax.plot(*sw(c.target).T, color=colours["path"], lw=3, alpha=0.35)
                 top.plot(c.target[:, 0], c.target[:, 2], color=colours["path"], lw=3, alpha=0.35)
+    wire = []
     for ob in scene.obstacles:
-        lines = [np.stack(e) for e in _box_edges(ob)] if isinstance(ob, Box) else _cylinder_lines(ob)
-        for ln in lines:
-            ax.plot(*sw(ln).T, color="0.35", lw=0.8)
+        wire += [np.stack(e) for e in _box_edges(ob)] if isinstance(ob, Box) else _cylinder_lines(ob)
         if isinstance(ob, Box):
             top.add_patch(Rectangle((ob.lower[0], ob.lower[2]), ob.upper[0] - ob.lower[0],
                                         ob.upper[2] - ob.lower[2], color="0.6"))
         else:
             top.add_patch(Circle((ob.base[0], ob.base[2]), ob.radius, color="0.6"))
+    if wire:  # every obstacle edge in one collection (one artist, not one line each)
+        ax.add_collection3d(Line3DCollection([sw(ln) for ln in wire], colors="0.35", linewidths=0.8))
     y_up_axes(ax, lo, hi)
     top.set_xlim(lo[0], hi[0])
     top.set_ylim(hi[2], lo[2])
@@ -92,7 +93,8 @@ def plot_plan(scene: Scene, positions: np.ndarray, annotations: np.ndarray, name
     top.set_ylabel("z (m)")
     top.set_title("top view (white: start, green: position constraints, blue: partial trajectories)")
     fig.suptitle(title or f"{scene.name}: planned paths (red: vortex, blue: laminar)")
-    fig.tight_layout()
+    # fixed margins: tight_layout measured every text twice and took half the picture's time
+    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.09, top=0.9, wspace=0.12)
     out = Path(out)
     fig.savefig(out)
     return out
@@ -169,6 +171,11 @@ def plot_plausibility(out: Path, measured: dict, reference, fps: float, title: s
     ax_v.set_ylabel("density")
     ax_v.set_title("speed of airborne frames")
     ax_k.set_xscale("log")
+    from matplotlib.ticker import LogLocator, NullFormatter
+
+    # minor ticks at 2 and 5 of each decade (not all eight): every tick is an artist to lay out
+    ax_k.xaxis.set_minor_locator(LogLocator(base=10, subs=(2.0, 5.0)))
+    ax_k.xaxis.set_minor_formatter(NullFormatter())
     ax_k.set_xlabel("curvature (1/m; below 1e-3 counted at 1e-3)")
     ax_k.set_ylabel("share of frames")
     ax_k.set_title("curvature of airborne frames")
@@ -181,10 +188,14 @@ def plot_plausibility(out: Path, measured: dict, reference, fps: float, title: s
     if not ax_s.lines:
         ax_s.text(0.5, 0.5, "no orientations yet (plan and optimised paths carry none)", ha="center",
                   va="center", transform=ax_s.transAxes, color="0.4")
-    for ax in (ax_v, ax_k, ax_c, ax_s):
-        ax.legend(fontsize=7, loc="best")
+    # the histograms' legends in a fixed corner ("best" searched every bar's corners) above the
+    # bars: headroom of half the tallest bar
+    for ax in (ax_v, ax_k):
+        ax.set_ylim(0.0, 1.5 * ax.get_ylim()[1])
+    for ax, loc in ((ax_v, "upper right"), (ax_k, "upper right"), (ax_c, "best"), (ax_s, "upper right")):
+        ax.legend(fontsize=7, loc=loc)
     fig.suptitle(title or "plausibility")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.07, top=0.92, wspace=0.22, hspace=0.32)
     out = Path(out)
     tmp = out.with_name("." + out.name + ".tmp.png")
     fig.savefig(tmp)

@@ -16,9 +16,8 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import CubicSpline
-
 from ..database.connect import fit_kabsch
+from ..motion.curves import gaussian_smooth, spline_resample
 from .library import SegmentLibrary
 
 MAX_SPEED_CHANGE = 0.25  # retiming may change speeds by at most this fraction before it is reported
@@ -134,9 +133,8 @@ def retime(points: np.ndarray, annotations: np.ndarray, frames: int):
     if p < 2:
         return np.repeat(points[:1], frames, 0), np.repeat(annotations[:1], frames), 1.0
     u = np.linspace(0, p - 1, frames)
-    cs = CubicSpline(np.arange(p), points, axis=0)
     ann = annotations[np.clip(np.rint(u).astype(int), 0, p - 1)]
-    return cs(u), ann, (p - 1) / max(frames - 1, 1)
+    return spline_resample(points, u), ann, (p - 1) / max(frames - 1, 1)
 
 
 def hermite_bump(n: int, k: int, at_end: bool) -> np.ndarray:
@@ -159,8 +157,6 @@ def smooth_joins(points: np.ndarray, sigma: float | None = None) -> np.ndarray:
     """Gaussian low-pass over frames (sigma in frames): turns the velocity steps
     that blending leaves at joins into short ramps; features of database segments span 20-60
     frames and keep their shape.  The ends are re-pinned by ``correct_ends`` afterwards."""
-    from scipy.ndimage import gaussian_filter1d
-
     sigma = JOIN_SIGMA if sigma is None else sigma
     n = len(points)
     m = int(np.ceil(4 * sigma))
@@ -170,7 +166,7 @@ def smooth_joins(points: np.ndarray, sigma: float | None = None) -> np.ndarray:
     head = 2 * points[0] - points[1:m + 1][::-1]
     tail = 2 * points[-1] - points[-m - 1:-1][::-1]
     padded = np.concatenate([head, points, tail])
-    return gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[m:m + n]
+    return gaussian_smooth(padded, sigma, axis=0)[m:m + n]
 
 
 def correct_ends(points: np.ndarray, fps: float, start: np.ndarray, goal: np.ndarray,

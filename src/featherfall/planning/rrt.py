@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .extend import ROOT, extend_core
 from .library import SegmentLibrary
 from .problem import PortionProblem
 
@@ -104,6 +105,19 @@ class StylisticRRT:
         self.connect_steps = connect_steps
         self.metres_per_frame = library.speed / library.fps
         self._last = np.stack([sh[-1] for sh in library.shapes])
+        finite = np.isfinite(library.cost)
+        self._successors = [np.flatnonzero(finite[k]) for k in range(library.k)]
+        self._predecessors = [np.flatnonzero(finite[:, k]) for k in range(library.k)]
+        # the same as flat arrays for the compiled extension step (extend.py)
+        csr = lambda lists: (np.concatenate([[0], np.cumsum([len(x) for x in lists])]).astype(np.int64),
+                             np.concatenate(lists).astype(np.int64) if lists else np.zeros(0, np.int64))
+        self._succ_csr = csr(self._successors)
+        self._pred_csr = csr(self._predecessors)
+        self._shape_ptr = np.concatenate([[0], np.cumsum(library.lengths)]).astype(np.int64)
+        self._shape_pts = np.ascontiguousarray(np.concatenate(library.shapes), dtype=float)
+        self._lib_arrays = tuple(np.ascontiguousarray(a, dtype=float) for a in
+                                 (library.rot, library.trans, library.end_pos))
+        self._lengths = np.ascontiguousarray(library.lengths, dtype=np.int64)
 
     # -- placement helpers -------------------------------------------------------------------
     def _world(self, rep: int, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -118,39 +132,41 @@ class StylisticRRT:
         return reps, R, np.matmul(R, self._last[reps][:, :, None])[:, :, 0]
 
     def _forward_candidates(self, tree: _Tree, i: int, rng):
-        """Placements of every segment that can follow node i: reps, R, t, end positions, end frames."""
+        """Placements of every segment that can follow node i: reps, end positions, end frames,
+        and ``place(c) -> (R, t)`` of candidate c (only the few candidates tried are placed)."""
         lib, w = self.lib, self.lib.window
         if tree.rep[i] < 0:
             reps, R, last = self._root_placements(rng)
             t = np.repeat(tree.pos[i][None], len(reps), 0)
             ends = last + t
             frames = tree.frame[i] + lib.lengths[reps] - 1
-            return reps, R, t, ends, frames
+            return reps, ends, frames, lambda c: (R[c], t[c])
         k = tree.rep[i]
-        reps = np.flatnonzero(np.isfinite(lib.cost[k]))
+        reps = self._successors[k]
         Ri, ti = tree.R[i], tree.t[i]
-        R = np.matmul(Ri, lib.rot[k, reps])
+        # t and ends as one product over all candidates: a product of one row can round differently
         t = lib.trans[k, reps] @ Ri.T + ti
         ends = lib.end_pos[k, reps] @ Ri.T + ti
         frames = tree.frame[i] + lib.lengths[reps] - w
-        return reps, R, t, ends, frames
+        return reps, ends, frames, lambda c: (np.matmul(Ri, lib.rot[k, reps[c]]), t[c])
 
     def _backward_candidates(self, tree: _Tree, i: int, rng):
-        """Placements of every segment that can precede node i (it ends where i's branch starts)."""
+        """Placements of every segment that can precede node i (it ends where i's branch starts);
+        returns like :meth:`_forward_candidates`."""
         lib, w = self.lib, self.lib.window
         if tree.rep[i] < 0:
             reps, R, last = self._root_placements(rng)
             t = tree.pos[i][None] - last
             frames = tree.frame[i] - (lib.lengths[reps] - 1)
-            return reps, R, t, t.copy(), frames
+            return reps, t, frames, lambda c: (R[c], t[c])
         k = tree.rep[i]
-        reps = np.flatnonzero(np.isfinite(lib.cost[:, k]))
+        reps = self._predecessors[k]
         Rk, tk = tree.R[i], tree.t[i]
-        Rjk = lib.rot[reps, k]
-        R = np.matmul(Rk, Rjk.transpose(0, 2, 1))  # R_j = R_k R_jk^T
+        # R_j = R_k R_jk^T, t_j = t_k - R_j t_jk: the branch's start is t_j, needed for all
+        R = np.matmul(Rk, lib.rot[reps, k].transpose(0, 2, 1))
         t = tk[None] - np.matmul(R, lib.trans[reps, k][:, :, None])[:, :, 0]
         frames = tree.frame[i] - (lib.lengths[reps] - w)
-        return reps, R, t, t.copy(), frames
+        return reps, t, frames, lambda c: (R[c], t[c])
 
     # -- connection between the trees --------------------------------------------------------
     def _join_costs(self, fwd: _Tree, bwd: _Tree, fi: np.ndarray, bi: np.ndarray, prob: PortionProblem):
@@ -215,12 +231,35 @@ class StylisticRRT:
 
         consider(fwd, 0, bwd, True)  # a start already at the goal
 
+        step = max(ws.clearance / 2, 1e-3)  # the workspace's dense-check spacing
+        geo = (step, ws.lower, ws.upper, float(ws.clearance), float(ws.ground_clearance), ws._boxes, ws._cyls)
+        rot, trans, end_pos = self._lib_arrays
+        R_out, t_out, end_out = np.empty((3, 3)), np.empty(3), np.empty(3)
+        pts_out = np.empty((int(lib.lengths.max()), 3))
+
         def extend(tree, other, forward, seed, seed_frame):
             """Grow ``tree`` by one branch toward (seed, seed_frame); returns the new node or -1."""
-            d = (np.sum((tree.pos[:tree.n] - seed) ** 2, axis=1)
-                 + (mpf * (tree.frame[:tree.n] - seed_frame)) ** 2)
-            node = int(np.argmin(d))
-            reps, R, t, ends, frames = (self._forward_candidates if forward else self._backward_candidates)(
+            ptr, idx = self._succ_csr if forward else self._pred_csr
+            bound = prob.goal_frame + slack if forward else prob.start_frame - slack
+            node, rep, frame, length = extend_core(
+                tree.pos, tree.frame, tree.rep, tree.R, tree.t, tree.n, np.asarray(seed, float),
+                float(seed_frame), mpf, forward, float(bound), rot, trans, end_pos, self._lengths,
+                lib.window, ptr, idx, self._shape_ptr, self._shape_pts, self.candidates_tried, *geo,
+                R_out, t_out, end_out, pts_out)
+            if rep == ROOT:
+                return extend_root(tree, other, forward, seed, seed_frame, node)
+            if rep < 0:
+                return -1
+            pts = pts_out[:length]
+            win = pts[-lib.window:] if forward else pts[:lib.window]
+            i = tree.add(end_out.copy(), frame, rep, R_out.copy(), t_out.copy(), node, win.copy())
+            consider(tree, i, other, forward)
+            return i
+
+        def extend_root(tree, other, forward, seed, seed_frame, node):
+            """A branch from a root (the nearest node ``node``): placements at random yaws, drawn
+            from the random stream; a root always counts as progress."""
+            reps, ends, frames, place = (self._forward_candidates if forward else self._backward_candidates)(
                 tree, node, rng)
             if len(reps) == 0:
                 return -1
@@ -230,12 +269,11 @@ class StylisticRRT:
             for c in np.argsort(dd)[: self.candidates_tried]:
                 if not np.isfinite(dd[c]):
                     break
-                if d[node] <= dd[c] and len(d) > 1 and tree.rep[node] >= 0:
-                    break  # no progress toward the seed
-                pts = self._world(reps[c], R[c], t[c])
+                Rc, tc = place(c)
+                pts = self._world(reps[c], Rc, tc)
                 if prob.workspace.valid_polyline(pts):
                     win = pts[-lib.window:] if forward else pts[:lib.window]
-                    idx = tree.add(ends[c], frames[c], reps[c], R[c], t[c], node, win)
+                    idx = tree.add(ends[c], frames[c], reps[c], Rc, tc, node, win)
                     consider(tree, idx, other, forward)
                     return idx
             return -1
@@ -262,7 +300,7 @@ class StylisticRRT:
                 seed = np.clip(line + rng.normal(0.0, sd, 3) * np.array([1.0, 0.5, 1.0]), lo, hi)
                 seed_frame = prob.start_frame + u * (prob.goal_frame - prob.start_frame)
             else:
-                seed = rng.uniform(lo, hi)
+                seed = lo + (hi - lo) * rng.random(3)  # rng.uniform(lo, hi), bit for bit, without its overhead
                 seed_frame = rng.uniform(prob.start_frame, prob.goal_frame)
                 if self.falling:
                     # a falling style explores sideways, not upwards: the seed's height follows the

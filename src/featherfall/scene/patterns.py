@@ -19,7 +19,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 # Streams of the scene seed (``default_rng([seed, stream, index])``).
 GROUP_STREAM = 1
@@ -144,6 +143,8 @@ def place_starts(rng: np.random.Generator, lower, upper, count: int, spacing: fl
 
 def min_spacing(points: np.ndarray) -> float:
     """Smallest distance between two of ``points`` (n, d); inf for n < 2."""
+    from scipy.spatial import cKDTree  # imported here: a fifth of a second, and most commands need none
+
     p = np.asarray(points, float)
     if len(p) < 2:
         return math.inf
@@ -306,6 +307,8 @@ def spread_points(candidates: np.ndarray, n: int, rng: np.random.Generator, iter
     is minutes for thousands of targets; a KD-tree makes the assignment step
     O(m log k).
     """
+    from scipy.spatial import cKDTree  # imported here: a fifth of a second, and most commands need none
+
     c = np.asarray(candidates, float)
     m = len(c)
     if n >= m:
