@@ -536,64 +536,50 @@ def _reference_advection(u, v, w, c, scheme):
         p = np.clip(p, 0, n) + 0.5
         return np.array([_trilinear_clamped(ghosted[a], p) for a in range(3)])
 
-    def advect(q, axis, cc):
+    def departure(idx, axis, cc):
+        # the departure point of face idx of the component normal to ``axis``, in that
+        # component's own fractional indices
         off = np.full(3, 0.5)
         off[axis] = 0.0
+        vel = np.empty(3)
+        for b in range(3):
+            if b == axis:
+                vel[b] = comps[b][idx]
+            else:
+                hi = np.array(idx) + 1
+                lo = hi.copy()
+                lo[axis] -= 1
+                vel[b] = 0.5 * (ghosted[b][tuple(lo)] + ghosted[b][tuple(hi)])
+        p = np.array(idx) + off
+        return np.clip(p - cc * sample(p - 0.5 * cc * vel), 0, n) - off
+
+    def inner_faces(shape, axis):
+        return [idx for idx in np.ndindex(*shape) if 0 < idx[axis] < shape[axis] - 1]
+
+    def advect(q, axis, cc):
         out = np.zeros_like(q)
-        for idx in np.ndindex(*q.shape):
-            if idx[axis] == 0 or idx[axis] == q.shape[axis] - 1:
-                continue
-            vel = np.empty(3)
-            for b in range(3):
-                if b == axis:
-                    vel[b] = comps[b][idx]
-                else:
-                    hi = np.array(idx) + 1
-                    lo = hi.copy()
-                    lo[axis] -= 1
-                    vel[b] = 0.5 * (ghosted[b][tuple(lo)] + ghosted[b][tuple(hi)])
-            p = np.array(idx) + off
-            mid = sample(p - 0.5 * cc * vel)
-            dep = np.clip(p - cc * mid, 0, n)
-            out[idx] = _trilinear_clamped(q, dep - off)
+        for idx in inner_faces(q.shape, axis):
+            out[idx] = _trilinear_clamped(q, departure(idx, axis, cc))
         return out
+
+    def stencil_range(q, f):
+        f = np.clip(f, 0, np.array(q.shape) - 1)
+        i0 = np.minimum(np.floor(f).astype(int), np.array(q.shape) - 2)
+        st = [q[tuple(np.minimum(i0 + k, np.array(q.shape) - 1))] for k in np.ndindex(2, 2, 2)]
+        return min(st), max(st)
 
     outs = []
     for axis in range(3):
         hat = advect(comps[axis], axis, c)
         if scheme == "maccormack":
             back = advect(hat, axis, -c)
-            cor = hat + 0.5 * (comps[axis] - back)
-            # fall back where the correction leaves the forward stencil's range
-            lo_, hi_ = np.zeros_like(hat), np.zeros_like(hat)
-            off = np.full(3, 0.5)
-            off[axis] = 0.0
-            for idx in np.ndindex(*hat.shape):
-                if idx[axis] == 0 or idx[axis] == hat.shape[axis] - 1:
-                    continue
-                # the stencil of the forward sample: recompute the departure point
-                vel = np.empty(3)
-                for b in range(3):
-                    if b == axis:
-                        vel[b] = comps[b][idx]
-                    else:
-                        hi = np.array(idx) + 1
-                        lo = hi.copy()
-                        lo[axis] -= 1
-                        vel[b] = 0.5 * (ghosted[b][tuple(lo)] + ghosted[b][tuple(hi)])
-                p = np.array(idx) + off
-                dep = np.clip(p - c * sample(p - 0.5 * c * vel), 0, n) - off
-                f = np.clip(dep, 0, np.array(hat.shape) - 1)
-                i0 = np.minimum(np.floor(f).astype(int), np.array(hat.shape) - 2)
-                st = [comps[axis][tuple(np.minimum(i0 + k, np.array(hat.shape) - 1))]
-                      for k in np.ndindex(2, 2, 2)]
-                lo_[idx], hi_[idx] = min(st), max(st)
-            keep = (cor < lo_) | (cor > hi_)
-            cor[keep] = hat[keep]
-            for idx in np.ndindex(*hat.shape):
-                if idx[axis] == 0 or idx[axis] == hat.shape[axis] - 1:
-                    cor[idx] = 0.0
-            hat = cor
+            out = np.zeros_like(hat)
+            for idx in inner_faces(hat.shape, axis):
+                cor = hat[idx] + 0.5 * (comps[axis][idx] - back[idx])
+                # fall back where the correction leaves the forward sample's stencil range
+                lo, hi = stencil_range(comps[axis], departure(idx, axis, c))
+                out[idx] = hat[idx] if (cor < lo or cor > hi) else cor
+            hat = out
         outs.append(hat)
     return outs
 

@@ -265,6 +265,23 @@ def test_group_coherence_reported_for_many_objects():
     assert all(q["satisfied"] for q in plan.report["constraints"])
 
 
+def _numpy_candidates(lib, tree, i, forward):
+    """The NumPy formulas of the placements after (forward) or before (backward) node i's
+    branch: reps, free-end positions, free-end frames, and place(c) -> (R, t)."""
+    k, w = tree.rep[i], lib.window
+    finite = np.isfinite(lib.cost)
+    if forward:  # T_j = T_i ∘ M_ij
+        reps = np.flatnonzero(finite[k])
+        Ri, ti = tree.R[i], tree.t[i]
+        t = lib.trans[k, reps] @ Ri.T + ti
+        ends = lib.end_pos[k, reps] @ Ri.T + ti
+        return reps, ends, tree.frame[i] + lib.lengths[reps] - w, lambda c: (Ri @ lib.rot[k, reps[c]], t[c])
+    reps = np.flatnonzero(finite[:, k])  # R_j = R_k R_jk^T, t_j = t_k - R_j t_jk
+    R = np.matmul(tree.R[i], lib.rot[reps, k].transpose(0, 2, 1))
+    t = tree.t[i][None] - np.matmul(R, lib.trans[reps, k][:, :, None])[:, :, 0]
+    return reps, t, tree.frame[i] - (lib.lengths[reps] - w), lambda c: (R[c], t[c])
+
+
 def _numpy_extend(rrt, tree, forward, seed, seed_frame, bound, ws):
     """The extension step written with NumPy (the formulas the compiled step replaces):
     (node, rep, frame, R, t, end) of the branch it would add, rep = -1 when none."""
@@ -274,7 +291,7 @@ def _numpy_extend(rrt, tree, forward, seed, seed_frame, bound, ws):
     node = int(np.argmin(d))
     if tree.rep[node] < 0:
         return node, ROOT, None, None, None, None
-    reps, ends, frames, place = (rrt._forward_candidates if forward else rrt._backward_candidates)(tree, node, None)
+    reps, ends, frames, place = _numpy_candidates(rrt.lib, tree, node, forward)
     ok = frames <= bound if forward else frames >= bound
     dd = np.sum((ends - seed) ** 2, axis=1) + (rrt.metres_per_frame * (frames - seed_frame)) ** 2
     dd[~ok] = np.inf
@@ -305,9 +322,10 @@ def test_compiled_extension_step_agrees_with_the_numpy_formulas(forward):
     while tree.n < 60:
         i = int(rng.integers(tree.n))
         if tree.rep[i] < 0:
-            reps, ends, frames, place = (rrt._forward_candidates if forward else rrt._backward_candidates)(tree, i, rng)
+            reps, ends, frames, Rs, ts = rrt._root_candidates(tree, i, forward, rng)
+            place = lambda c: (Rs[c], ts[c])  # noqa: E731
         else:
-            reps, ends, frames, place = (rrt._forward_candidates if forward else rrt._backward_candidates)(tree, i, None)
+            reps, ends, frames, place = _numpy_candidates(lib, tree, i, forward)
         c = int(rng.integers(len(reps)))
         R, t = place(c)
         pts = rrt._world(reps[c], R, t)

@@ -191,7 +191,7 @@ def _polyline_margin(p, step, lo, hi, clearance, ground_clearance, boxes, cyls):
         dy = p[i + 1, 1] - p[i, 1]
         dz = p[i + 1, 2] - p[i, 2]
         n = max(n, int(math.ceil(math.sqrt(dx * dx + dy * dy + dz * dz) / step)))
-    if n <= 1 or m == 1:
+    if n <= 1:  # a single vertex, or every piece short enough already
         return _min_margin(p, lo, hi, clearance, ground_clearance, boxes, cyls)
     best = np.inf
     q = np.empty((n, 3))

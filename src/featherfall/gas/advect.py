@@ -113,28 +113,6 @@ def _collocated_sample(vx, vy, vz, nx, ny, nz, px, py, pz):
 
 
 @njit(inline="always", **_JIT)
-def _face_setup(axis, vel):
-    # per-axis constants: the sample offsets (index units) of the component's faces, the flat
-    # step from a face's upper cell to its lower one in the ghosted array, and the selector
-    # of the face's own component
-    ny = vel.shape[2] - 2
-    nz = vel.shape[3] - 2
-    ox = 0.0 if axis == 0 else 0.5
-    oy = 0.0 if axis == 1 else 0.5
-    oz = 0.0 if axis == 2 else 0.5
-    if axis == 0:
-        back = np.uint64((ny + 2) * (nz + 2))
-    elif axis == 1:
-        back = np.uint64(nz + 2)
-    else:
-        back = np.uint64(1)
-    sa = 1.0 if axis == 0 else 0.0
-    sb = 1.0 if axis == 1 else 0.0
-    sg = 1.0 if axis == 2 else 0.0
-    return ox, oy, oz, back, sa, sb, sg
-
-
-@njit(inline="always", **_JIT)
 def _departure(vx, vy, vz, nx, ny, nz, hv, back, qs, sa, sb, sg, px, py, pz, c):
     # midpoint (RK2) backtrace from the face centre (px, py, pz), clamped to the box.
     # The face's velocity: its own component ``qs`` exactly, the two others averaged over the
@@ -178,10 +156,23 @@ def _zero_wall_faces(axis, out):
 @njit(inline="always", **_JIT)
 def _setup(axis, vel):
     # what every face of the component normal to ``axis`` shares: the ghosted field's flat
-    # components and sizes, and the per-axis constants of _face_setup
-    ox, oy, oz, back, sa, sb, sg = _face_setup(axis, vel)
-    return (vel[0].reshape(-1), vel[1].reshape(-1), vel[2].reshape(-1),
-            vel.shape[1] - 2, vel.shape[2] - 2, vel.shape[3] - 2, ox, oy, oz, back, sa, sb, sg)
+    # components and sizes; the sample offsets (index units) of the component's faces; the flat
+    # step from a face's upper cell to its lower one in the ghosted field; and the selector of
+    # the face's own component
+    nx, ny, nz = vel.shape[1] - 2, vel.shape[2] - 2, vel.shape[3] - 2
+    ox = 0.0 if axis == 0 else 0.5
+    oy = 0.0 if axis == 1 else 0.5
+    oz = 0.0 if axis == 2 else 0.5
+    if axis == 0:
+        back = np.uint64((ny + 2) * (nz + 2))
+    elif axis == 1:
+        back = np.uint64(nz + 2)
+    else:
+        back = np.uint64(1)
+    sa = 1.0 if axis == 0 else 0.0
+    sb = 1.0 if axis == 1 else 0.0
+    sg = 1.0 if axis == 2 else 0.0
+    return (vel[0].reshape(-1), vel[1].reshape(-1), vel[2].reshape(-1), nx, ny, nz, ox, oy, oz, back, sa, sb, sg)
 
 
 @njit(inline="always", **_JIT)

@@ -124,11 +124,10 @@ def cell_forces(work, u, v, w, dx, eps, fluid=None, user_force=None):
     """eps dx (N x omega) plus ``user_force`` ((nx, ny, nz, 3) or None), m/s^2, into
     ``work.force`` (3, nx, ny, nz), which it returns; ``fluid``: a cell mask where obstacles
     stand (no confinement in solid cells), None for none."""
-    if eps != 0.0:
-        vorticity(u, v, w, dx, work.omega, work.mag)
-    else:
-        work.omega[...] = 0.0
-        work.mag[...] = 0.0
+    if eps == 0.0:  # no confinement: the user force alone
+        work.force[...] = 0.0 if user_force is None else np.moveaxis(user_force, -1, 0)
+        return work.force
+    vorticity(u, v, w, dx, work.omega, work.mag)
     user = work.zero_user() if user_force is None else user_force
     s = float(eps) * float(dx)
     if fluid is None:

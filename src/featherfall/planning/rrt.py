@@ -105,14 +105,13 @@ class StylisticRRT:
         self.connect_steps = connect_steps
         self.metres_per_frame = library.speed / library.fps
         self._last = np.stack([sh[-1] for sh in library.shapes])
+        # the connection table as flat arrays for the compiled extension step (extend.py): for
+        # representative k, the representatives that may follow it (succ) and precede it (pred)
         finite = np.isfinite(library.cost)
-        self._successors = [np.flatnonzero(finite[k]) for k in range(library.k)]
-        self._predecessors = [np.flatnonzero(finite[:, k]) for k in range(library.k)]
-        # the same as flat arrays for the compiled extension step (extend.py)
-        csr = lambda lists: (np.concatenate([[0], np.cumsum([len(x) for x in lists])]).astype(np.int64),
-                             np.concatenate(lists).astype(np.int64) if lists else np.zeros(0, np.int64))
-        self._succ_csr = csr(self._successors)
-        self._pred_csr = csr(self._predecessors)
+        csr = lambda rows: (np.concatenate([[0], np.cumsum(rows.sum(axis=1))]).astype(np.int64),
+                            np.nonzero(rows)[1].astype(np.int64))
+        self._succ_csr = csr(finite)
+        self._pred_csr = csr(finite.T)
         self._shape_ptr = np.concatenate([[0], np.cumsum(library.lengths)]).astype(np.int64)
         self._shape_pts = np.ascontiguousarray(np.concatenate(library.shapes), dtype=float)
         self._lib_arrays = tuple(np.ascontiguousarray(a, dtype=float) for a in
@@ -131,42 +130,16 @@ class StylisticRRT:
         R = yaw(rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.tile(np.arange(y), k) / y)
         return reps, R, np.matmul(R, self._last[reps][:, :, None])[:, :, 0]
 
-    def _forward_candidates(self, tree: _Tree, i: int, rng):
-        """Placements of every segment that can follow node i: reps, end positions, end frames,
-        and ``place(c) -> (R, t)`` of candidate c (only the few candidates tried are placed)."""
-        lib, w = self.lib, self.lib.window
-        if tree.rep[i] < 0:
-            reps, R, last = self._root_placements(rng)
+    def _root_candidates(self, tree: _Tree, i: int, forward: bool, rng):
+        """Placements of the first branch at root i (every representative at ``root_yaws`` yaws,
+        drawn from ``rng``): reps, free-end positions, free-end frames, rotations, translations.
+        A forward branch starts at the root, a backward one ends there."""
+        reps, R, last = self._root_placements(rng)
+        if forward:
             t = np.repeat(tree.pos[i][None], len(reps), 0)
-            ends = last + t
-            frames = tree.frame[i] + lib.lengths[reps] - 1
-            return reps, ends, frames, lambda c: (R[c], t[c])
-        k = tree.rep[i]
-        reps = self._successors[k]
-        Ri, ti = tree.R[i], tree.t[i]
-        # t and ends as one product over all candidates: a product of one row can round differently
-        t = lib.trans[k, reps] @ Ri.T + ti
-        ends = lib.end_pos[k, reps] @ Ri.T + ti
-        frames = tree.frame[i] + lib.lengths[reps] - w
-        return reps, ends, frames, lambda c: (np.matmul(Ri, lib.rot[k, reps[c]]), t[c])
-
-    def _backward_candidates(self, tree: _Tree, i: int, rng):
-        """Placements of every segment that can precede node i (it ends where i's branch starts);
-        returns like :meth:`_forward_candidates`."""
-        lib, w = self.lib, self.lib.window
-        if tree.rep[i] < 0:
-            reps, R, last = self._root_placements(rng)
-            t = tree.pos[i][None] - last
-            frames = tree.frame[i] - (lib.lengths[reps] - 1)
-            return reps, t, frames, lambda c: (R[c], t[c])
-        k = tree.rep[i]
-        reps = self._predecessors[k]
-        Rk, tk = tree.R[i], tree.t[i]
-        # R_j = R_k R_jk^T, t_j = t_k - R_j t_jk: the branch's start is t_j, needed for all
-        R = np.matmul(Rk, lib.rot[reps, k].transpose(0, 2, 1))
-        t = tk[None] - np.matmul(R, lib.trans[reps, k][:, :, None])[:, :, 0]
-        frames = tree.frame[i] - (lib.lengths[reps] - w)
-        return reps, t, frames, lambda c: (R[c], t[c])
+            return reps, last + t, tree.frame[i] + self.lib.lengths[reps] - 1, R, t
+        t = tree.pos[i][None] - last
+        return reps, t, tree.frame[i] - (self.lib.lengths[reps] - 1), R, t
 
     # -- connection between the trees --------------------------------------------------------
     def _join_costs(self, fwd: _Tree, bwd: _Tree, fi: np.ndarray, bi: np.ndarray, prob: PortionProblem):
@@ -259,21 +232,17 @@ class StylisticRRT:
         def extend_root(tree, other, forward, seed, seed_frame, node):
             """A branch from a root (the nearest node ``node``): placements at random yaws, drawn
             from the random stream; a root always counts as progress."""
-            reps, ends, frames, place = (self._forward_candidates if forward else self._backward_candidates)(
-                tree, node, rng)
-            if len(reps) == 0:
-                return -1
+            reps, ends, frames, R, t = self._root_candidates(tree, node, forward, rng)
             ok_time = frames <= prob.goal_frame + slack if forward else frames >= prob.start_frame - slack
             dd = np.sum((ends - seed) ** 2, axis=1) + (mpf * (frames - seed_frame)) ** 2
             dd[~ok_time] = np.inf
             for c in np.argsort(dd)[: self.candidates_tried]:
                 if not np.isfinite(dd[c]):
                     break
-                Rc, tc = place(c)
-                pts = self._world(reps[c], Rc, tc)
+                pts = self._world(reps[c], R[c], t[c])
                 if prob.workspace.valid_polyline(pts):
                     win = pts[-lib.window:] if forward else pts[:lib.window]
-                    idx = tree.add(ends[c], frames[c], reps[c], Rc, tc, node, win)
+                    idx = tree.add(ends[c], frames[c], reps[c], R[c], t[c], node, win)
                     consider(tree, idx, other, forward)
                     return idx
             return -1
