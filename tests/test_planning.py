@@ -353,3 +353,89 @@ def test_compiled_extension_step_agrees_with_the_numpy_formulas(forward):
         outcomes.append(rep)
     # both outcomes exercised: a branch added (about half the seeds) and none (blocked or no progress)
     assert any(r >= 0 for r in outcomes) and -1 in outcomes
+
+
+def test_style_deficit_is_the_largest_shortfall_of_the_plausibility_checks(maze_plan):
+    """The planner's score of a path is the judged figures' own: at most 1 exactly when every
+    climbing, KS and speed check of `featherfall inspect` passes, and equal to the largest check
+    value over its limit (climbing as excess over the reference's by the margin)."""
+    from featherfall.database.store import MotionDatabase
+    from featherfall.motion import plausibility as pl
+    from featherfall.planning.library import SegmentLibrary
+    from featherfall.planning.plan import database_for
+
+    scene, plan = maze_plan
+    path = database_for(scene, None)
+    lib = SegmentLibrary.from_database(MotionDatabase.load(path))
+    ref = pl.database_reference(str(path))
+    rng = np.random.default_rng(0)
+    cases = [plan.positions[:, 0]]
+    for _ in range(4):  # a planned path slowed, sped up or shaken: each fails a different check
+        scale = rng.uniform(0.5, 1.6)
+        t = np.clip(np.arange(scene.frames) * scale, 0, scene.frames - 1)
+        p = np.stack([np.interp(t, np.arange(scene.frames), plan.positions[:, 0, j]) for j in range(3)], 1)
+        cases.append(p + rng.normal(0, rng.uniform(0, 0.01), p.shape) * (p[:, 1:2] > 0.2))
+    seen = set()
+    for p in cases:
+        sec, _ = pl.measure(p[:, None], scene.fps, 0.0, ["f1"], ref)
+        c = {x["name"]: x for x in sec["checks"]}
+        terms = [c["KS D of speed"]["value"] / pl.KS_LIMIT, c["KS D of curvature"]["value"] / pl.KS_LIMIT,
+                 (c["climbing share"]["value"] - ref.to_dict()["climbing_share"]) / pl.CLIMB_MARGIN,
+                 abs(c["median speed / reference's"]["value"] - 1) / pl.SPEED_TOLERANCE]
+        d = lib.style_deficit([p], 0.0)
+        assert d == pytest.approx(max(terms), rel=1e-9, abs=1e-12)
+        assert (d <= 1) == sec["passed"]
+        seen.add(sec["passed"])
+    assert seen == {True, False}
+
+
+def test_the_last_portion_is_planned_again_until_it_moves_like_the_style(monkeypatch):
+    """A landing whose paths miss the style's goals is planned at every landing time, then again
+    from fresh seeds at the best one, and the most stylish path is kept; one that meets them at
+    once is planned once.  Earlier portions are planned once."""
+    from featherfall.database.store import MotionDatabase
+    from featherfall.planning import plan as P
+    from featherfall.planning.library import SegmentLibrary
+
+    scene = load_scene(SCENES / "maze.toml")
+    lib = SegmentLibrary.from_database(MotionDatabase.load(P.database_for(scene, None)))
+    judged = []
+    real = SegmentLibrary.style_deficit
+
+    def spy(self, paths, ground):
+        judged.append(real(self, paths, ground))
+        return judged[-1]
+
+    monkeypatch.setattr(SegmentLibrary, "style_deficit", spy)
+    monkeypatch.setattr(P, "STYLE_ACCEPT", -1.0)  # nothing is good enough: every round runs
+    op = P.plan_object(scene, 0, lib)
+    info = op.portions[0]
+    arrivals = len({min(299, int(round(max(lib.natural_frames(scene.objects[0].start_position,
+                                                              np.array([3.4, 0.05, 3.2]), np.zeros(3)), 2) * s)))
+                    for s in P.LANDING_STRETCH})
+    assert info["style_tries"] == len(judged) == arrivals + P.STYLE_TRIES - 1
+    assert info["style_deficit"] == min(judged)
+    landed = info["landed_frame"]
+    assert np.allclose(op.positions[landed:], op.positions[-1])  # it lies where it landed
+    monkeypatch.setattr(P, "STYLE_ACCEPT", np.inf)  # the first reached path is kept
+    judged.clear()
+    once = P.plan_object(scene, 0, lib)
+    assert once.portions[0]["style_tries"] == len(judged) == 1
+    monkeypatch.setattr(P, "STYLE_ACCEPT", -1.0)
+    judged.clear()
+    two = P.plan_object(load_scene(SCENES / "two_constraints.toml"), 0, lib)
+    assert [p["style_tries"] for p in two.portions[:-1]] == [1, 1] and two.portions[-1]["style_tries"] >= P.STYLE_TRIES
+
+
+def test_segments_are_shifted_so_every_connection_closes():
+    from featherfall.planning.assemble import spread_discontinuity
+
+    rng = np.random.default_rng(1)
+    world = [np.cumsum(rng.normal(0, 0.05, (20, 3)), 0) + rng.normal(0, 0.3, 3) for _ in range(4)]
+    start = np.array([1.0, 3.0, 1.0])
+    out = spread_discontinuity(world, 5, start)
+    assert np.allclose(out[0][0], start, atol=1e-12)
+    for a, b in zip(out, out[1:]):
+        assert np.allclose(np.mean(b[:5] - a[-5:], axis=0), 0, atol=1e-12)
+    for w, o in zip(world, out):  # whole segments move rigidly (a shift)
+        assert np.allclose(np.ptp(o - w, axis=0), 0, atol=1e-12)

@@ -104,13 +104,13 @@ def test_ks_against_itself_is_zero_and_against_a_disjoint_sample_is_one():
     assert pl.ks_statistic(x[:1], x) is None
 
 
-@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize("seed", range(8))
 def test_ks_equals_scipys_two_sample_statistic(seed):
     from scipy import stats
 
     rng = np.random.default_rng(seed)
     a = rng.normal(0, 1, int(rng.integers(2, 300)))
-    b = rng.normal(0.3, 1.4, int(rng.integers(2, 300)))
+    b = rng.normal(0.3, 1.4, int(rng.integers(2, 300) if seed < 5 else 20000))  # 5-7: a reference's size
     if seed % 2:  # ties within and across the samples
         a, b = np.round(a, 1), np.round(b, 1)
     assert pl.ks_statistic(a, b) == pytest.approx(stats.ks_2samp(a, b).statistic, abs=1e-12)

@@ -71,13 +71,20 @@ def ks_statistic(a: np.ndarray, b: np.ndarray) -> float | None:
     functions (None when either sample has fewer than 2 values).  NumPy only: SciPy's stats
     module costs most of a second to import (docs/design.md); equal to its ``ks_2samp`` statistic
     (tested)."""
-    a = np.sort(np.asarray(a, dtype=float).ravel())
-    b = np.sort(np.asarray(b, dtype=float).ravel())
+    return ks_sorted(np.sort(np.asarray(a, dtype=float).ravel()), np.sort(np.asarray(b, dtype=float).ravel()))
+
+
+def ks_sorted(a: np.ndarray, b: np.ndarray) -> float | None:
+    """:func:`ks_statistic` of two samples already sorted, in O(len(a) log len(b)): the planner
+    scores each candidate path against the style database's ~10⁵ sorted values.  Between two
+    consecutive values of ``a`` its distribution function is flat while ``b``'s only rises, so
+    the largest gap lies at a value of ``a``, just before or at it."""
     if len(a) < 2 or len(b) < 2:
         return None
-    at = np.concatenate([a, b])  # both functions step only at sample values
-    gap = np.searchsorted(a, at, side="right") / len(a) - np.searchsorted(b, at, side="right") / len(b)
-    return float(np.max(np.abs(gap)))
+    n, m = len(a), len(b)
+    gap_at = np.searchsorted(a, a, side="right") / n - np.searchsorted(b, a, side="right") / m
+    gap_before = np.searchsorted(a, a, side="left") / n - np.searchsorted(b, a, side="left") / m
+    return float(max(np.max(np.abs(gap_at)), np.max(np.abs(gap_before))))
 
 
-__all__ = ["constraint_tolerance", "dense_clearance", "ks_statistic", "measure_constraints", "object_workspace"]
+__all__ = ["constraint_tolerance", "dense_clearance", "ks_sorted", "ks_statistic", "measure_constraints", "object_workspace"]

@@ -3,8 +3,9 @@
 1. refine: each segment descends its cluster subtree for the member with the best
    continuity with both neighbours (§4: "traverse the subtree rooted at s_i"), laid
    where the planner placed its representative;
-2. spread the chain's discontinuities (the join of the two trees above all) uniformly
-   over all connections (§4: "uniformly redistribute the discontinuity");
+2. close every connection by shifting whole segments, leaving the chain's discontinuity (the
+   join of the two trees above all) at the goal, where step 5 spreads it over the portion's
+   time (§4: "uniformly redistribute the discontinuity");
 3. blend consecutive segments over their overlap window (smoothstep weights);
 4. retime to the portion's frame count (uniform time scaling, cubic interpolation) and
    low-pass the result lightly (Gaussian, 2 frames) so joins have no velocity steps;
@@ -79,15 +80,17 @@ def refine_chain(lib: SegmentLibrary, placements: list, max_depth: int = 64) -> 
     return list(zip(world, anns))
 
 
-def spread_discontinuity(world: list[np.ndarray], window: int, start: np.ndarray, goal: np.ndarray | None
-                         ) -> list[np.ndarray]:
-    """Shift whole segments so that every connection carries the same share of the chain's
-    total discontinuity (§4: "uniformly redistribute the discontinuity to all connections").
+def spread_discontinuity(world: list[np.ndarray], window: int, start: np.ndarray) -> list[np.ndarray]:
+    """Shift whole segments so that the chain starts at ``start`` and every connection between
+    segments closes (§4's redistribution of the discontinuity, spread over time rather than over
+    the connections; docs/design.md).
 
-    Connections: start -> first segment, each overlap (mean offset of the head window from
-    the predecessor's tail window), last segment -> goal.  With gaps G_c and their mean u,
-    segment s moves by sum_{c <= s} (u - G_c); every connection then has the gap u, which the
-    blending and the exact end correction absorb.
+    Connections: start -> first segment, each overlap (mean offset of the head window from the
+    predecessor's tail window).  With gaps G_c, segment s moves by -sum_{c <= s} G_c; what is left
+    at the goal (the chain's whole discontinuity, the join of the two trees above all) is spread
+    over the portion's time by the exact end correction (:func:`correct_ends`), a smoothstep,
+    rather than by a shift of each segment that the 5-frame blend of every overlap would turn
+    into a kink.
     """
     n = len(world)
     if n == 0:
@@ -95,11 +98,7 @@ def spread_discontinuity(world: list[np.ndarray], window: int, start: np.ndarray
     gaps = [world[0][0] - np.asarray(start, float)]
     for s in range(1, n):
         gaps.append(np.mean(world[s][:window] - world[s - 1][-window:], axis=0))
-    if goal is not None:
-        gaps.append(np.asarray(goal, float) - world[-1][-1])
-    gaps = np.array(gaps)
-    u = gaps.mean(axis=0)
-    delta = np.cumsum(u - gaps, axis=0)
+    delta = -np.cumsum(np.array(gaps), axis=0)
     return [p + delta[s] for s, p in enumerate(world)]
 
 

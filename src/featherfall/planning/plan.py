@@ -33,6 +33,11 @@ ATTEMPTS = 4
 #: a landing is planned at the style's natural fall time; where that fails (a maze makes the way
 #: longer than the fall), at these multiples of it, then at the keyframe's own frame
 LANDING_STRETCH = (1.0, 1.3, 1.7, 2.2)
+#: rounds of RRT runs per portion at most: a reached path that does not meet the style's goals
+#: (``SegmentLibrary.style_deficit`` above :data:`STYLE_ACCEPT`) is planned again from fresh
+#: seeds, and the most stylish one kept (``_styled_portion``)
+STYLE_TRIES = 5
+STYLE_ACCEPT = 1.0
 
 
 class PlanningError(ValueError):
@@ -85,8 +90,7 @@ def _plan_portion(lib: SegmentLibrary, rrt: StylisticRRT, prob: PortionProblem, 
         res = rrt.plan(prob)
         if res.placements:
             refined = refine_chain(lib, res.placements)
-            world = spread_discontinuity([p for p, _ in refined], lib.window, prob.start,
-                                         prob.goal if res.status != FAILED else None)
+            world = spread_discontinuity([p for p, _ in refined], lib.window, prob.start)
             pts, ann = blend(world, lib.window, [a for _, a in refined])
             if res.status == FAILED:  # best effort: finish with a straight run to the goal
                 tail = np.linspace(pts[-1], prob.goal, max(2, prob.frames // 4))[1:]
@@ -183,8 +187,50 @@ def _free_tail(lib: SegmentLibrary, ws: Workspace, start: np.ndarray, velocity: 
     return np.concatenate(pts)[:frames], np.concatenate(anns)[:frames]
 
 
+def _styled_portion(lib: SegmentLibrary, rrt: StylisticRRT, problems: list[tuple[int, PortionProblem]],
+                    seed_key: list[int], ground: float, before: list[np.ndarray], rounds: int | None = None
+                    ) -> tuple[int, np.ndarray, np.ndarray, dict]:
+    """Plan a portion whose end may be at several frames (``problems``: (end frame, problem), in
+    order of preference) so that the object moves like the style: each problem in turn, and the
+    first reached path whose :meth:`SegmentLibrary.style_deficit`, pooled with the portions
+    planned ``before`` it, is at most :data:`STYLE_ACCEPT` is kept; failing that, the problem
+    of the most stylish path so far again from fresh seeds, up to ``rounds`` rounds in all
+    (default :data:`STYLE_TRIES`), and
+    the most stylish reached path kept.  The planner gives an object's last moving portion
+    (its landing, or its fall after the last constraint) every round and the others one: the
+    statistics of a path judged before the portions after it are known misjudge it (a helix
+    scene's first portion, climbing in 14 % of its frames where the whole path climbs in 8 %,
+    was passed over for a curlier one).  Only reached paths are judged; when none is reached in
+    the first round, the last problem's result (a best effort) is returned and no more is tried.
+    Seeds: ``SeedSequence(seed_key + [attempt])`` in the first round (the planner's seeds before
+    the rounds existed), ``seed_key + [attempt, round]`` after.  Returns (end frame, points,
+    annotations, info); info holds ``style_deficit`` and ``style_tries``."""
+    best, last, tries = None, None, 0
+    for rnd in range(STYLE_TRIES if rounds is None else rounds):
+        for arrive, prob in (problems if rnd == 0 else [p for p in problems if p[0] == best[1]]):
+            seeds = [np.random.SeedSequence(seed_key + ([a] if rnd == 0 else [a, rnd])).generate_state(1)[0]
+                     for a in range(ATTEMPTS)]
+            pts, an, info = _plan_portion(lib, rrt, prob, seeds)
+            tries += 1
+            last = (arrive, pts, an, info)
+            if info["status"] != "reached":
+                continue
+            deficit = lib.style_deficit(before + [pts], ground)
+            info["style_deficit"] = deficit
+            if best is None or deficit < best[0]:
+                best = (deficit, arrive, pts, an, info)
+            if deficit <= STYLE_ACCEPT:
+                break
+        if best is None or best[0] <= STYLE_ACCEPT:
+            break
+    arrive, pts, an, info = last if best is None else best[1:]
+    info["style_tries"] = tries
+    return arrive, pts, an, info
+
+
 def _falling_tail(lib: SegmentLibrary, rrt: StylisticRRT, ws: Workspace, start: np.ndarray, velocity: np.ndarray,
-                  frames: int, seeds, time_limit: float, max_branches: int):
+                  frames: int, seed_key: list[int], time_limit: float, max_branches: int,
+                  before: list[np.ndarray]):
     """Unconstrained motion after the last constraint for a style with gravity: the object falls to
     the ground as its style falls and lies there — a portion planned like a landing (natural
     duration, the tube and falling seeds of the RRT) to the point below it, drifted on by its
@@ -211,7 +257,7 @@ def _falling_tail(lib: SegmentLibrary, rrt: StylisticRRT, ws: Workspace, start: 
         return None
     prob = PortionProblem(start, 0, goal, max(natural, 2), ws, start_velocity=velocity, time_limit=time_limit,
                           max_branches=max_branches)
-    pts, ann, info = _plan_portion(lib, rrt, prob, seeds)
+    _, pts, ann, info = _styled_portion(lib, rrt, [(prob.goal_frame, prob)], seed_key, float(ws.lower[1]), before)
     if info["status"] == FAILED:
         return None
     pts, ann = pts[1:], ann[1:]
@@ -231,11 +277,13 @@ def plan_object(scene: Scene, index: int, lib: SegmentLibrary, *, time_limit: fl
     anchors, fixed, vel_constraints = _anchors(scene, obj.name)
     landings = {c.frame for c in scene.constraints_for(obj.name) if c.kind == "position" and c.landing}
     frames = scene.frames
+    ground = float(np.asarray(scene.domain[0], float)[1])
     pos = np.zeros((frames, 3))
     ann = np.zeros(frames, np.int8)
     f_start = obj.start_frame
     pos[:f_start + 1] = obj.start_position
     portions = []
+    planned = []  # the portions' paths so far, which each next one is judged with
     velocity = np.asarray(obj.start_velocity, float)
     for f, p in fixed.items():
         pos[f] = p
@@ -256,23 +304,13 @@ def plan_object(scene: Scene, index: int, lib: SegmentLibrary, *, time_limit: fl
             if natural is not None and fa + natural < fb:
                 n0 = max(natural, 2)
                 arrivals = sorted({min(fb, fa + int(round(n0 * s))) for s in LANDING_STRETCH})
-        seeds = [np.random.SeedSequence([scene.seed, index, k, a]).generate_state(1)[0] for a in range(ATTEMPTS)]
-        best = None
-        for arrive in arrivals:
-            prob = PortionProblem(pa, fa, pb, arrive, ws, start_velocity=start_v, goal_velocity=goal_v,
-                                  time_limit=time_limit, max_branches=max_branches)
-            pts, an, info = _plan_portion(lib, rrt, prob, seeds)
-            if info["status"] != "reached":
-                continue
-            # reached: keep it unless it had to hurry (a way longer than the straight fall); then
-            # a later landing is tried, and the path nearest the style's speed kept
-            ratio = float(np.median(np.linalg.norm(np.diff(pts, axis=0), axis=1))) * scene.fps / lib.frame_speed
-            if best is None or abs(np.log(ratio)) < abs(np.log(best[0])):
-                best = (ratio, arrive, pts, an, info)
-            if ratio <= 1 + MAX_SPEED_CHANGE:
-                break
-        if best is not None:
-            _, arrive, pts, an, info = best
+        problems = [(arrive, PortionProblem(pa, fa, pb, arrive, ws, start_velocity=start_v, goal_velocity=goal_v,
+                                            time_limit=time_limit, max_branches=max_branches))
+                    for arrive in arrivals]
+        final = k == len(anchors) - 2 and (fb in landings or fb == frames - 1)
+        arrive, pts, an, info = _styled_portion(lib, rrt, problems, [scene.seed, index, k], ground, planned,
+                                                STYLE_TRIES if final else 1)
+        planned.append(pts)
         pos[fa:arrive + 1] = pts
         ann[fa:arrive + 1] = an
         if arrive < fb:
@@ -285,9 +323,8 @@ def plan_object(scene: Scene, index: int, lib: SegmentLibrary, *, time_limit: fl
         portions.append({"object": obj.name, "portion": k, "frames": [int(fa), int(fb)], **extra, **info})
     last = anchors[-1][0] if anchors else f_start
     rng = np.random.default_rng([scene.seed, index, 1 << 20])
-    tail = _falling_tail(lib, rrt, ws, pos[last], velocity, frames - 1 - last,
-                         [np.random.SeedSequence([scene.seed, index, 1 << 20, a]).generate_state(1)[0]
-                          for a in range(ATTEMPTS)], time_limit, max_branches) if lib.vertical_only else None
+    tail = _falling_tail(lib, rrt, ws, pos[last], velocity, frames - 1 - last, [scene.seed, index, 1 << 20],
+                         time_limit, max_branches, planned) if lib.vertical_only else None
     if tail is None:
         tail = _free_tail(lib, ws, pos[last], velocity, frames - 1 - last, rng)
     pos[last + 1:] = tail[0]
