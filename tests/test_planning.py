@@ -355,6 +355,64 @@ def test_compiled_extension_step_agrees_with_the_numpy_formulas(forward):
     assert any(r >= 0 for r in outcomes) and -1 in outcomes
 
 
+def _numpy_join_costs(fwd, bwd, fi, bi, w, tw):
+    """The join cost of forward nodes fi with backward nodes bi, as NumPy array formulas (the
+    planner's before its compiled ``best_join``): the reference it is compared with."""
+    rf, rb = fwd.rep[fi], bwd.rep[bi]
+    cost = np.full(len(fi), np.inf)
+    m = (rf >= 0) & (rb >= 0)
+    if m.any():
+        d = fwd.win[fi[m]] - bwd.win[bi[m]]
+        mean = d.mean(axis=1)
+        resid = np.sqrt(np.mean(np.sum((d - mean[:, None]) ** 2, axis=2), axis=1))
+        dt = np.abs(bwd.frame[bi[m]] - (fwd.frame[fi[m]] - (w - 1)))
+        cost[m] = resid + np.linalg.norm(mean, axis=1) + tw * dt
+    m = (rf >= 0) ^ (rb >= 0)  # a root joins by its point
+    if m.any():
+        cost[m] = (np.linalg.norm(fwd.pos[fi[m]] - bwd.pos[bi[m]], axis=1)
+                   + tw * np.abs(bwd.frame[bi[m]] - fwd.frame[fi[m]]))
+    return cost
+
+
+def test_compiled_join_agrees_with_the_numpy_formulas():
+    from featherfall.database.store import MotionDatabase, shipped_database
+    from featherfall.planning.extend import best_join
+    from featherfall.planning.library import SegmentLibrary
+    from featherfall.planning.rrt import StylisticRRT, _Tree
+
+    lib = SegmentLibrary.from_database(MotionDatabase.load(shipped_database("feather")))
+    rrt = StylisticRRT(lib)
+    rng = np.random.default_rng(3)
+    trees = {}
+    for forward, root, f0 in ((True, [0.6, 3.5, 0.6], 0.0), (False, [2.8, 0.4, 3.0], 299.0)):
+        tree = _Tree(np.array(root), f0, lib.window)
+        while tree.n < 40:  # random placements, as in the extension test
+            i = int(rng.integers(tree.n))
+            if tree.rep[i] < 0:
+                reps, ends, frames, Rs, ts = rrt._root_candidates(tree, i, forward, rng)
+                place = lambda c: (Rs[c], ts[c])  # noqa: E731
+            else:
+                reps, ends, frames, place = _numpy_candidates(lib, tree, i, forward)
+            c = int(rng.integers(len(reps)))
+            R, t = place(c)
+            pts = rrt._world(reps[c], R, t)
+            tree.add(ends[c], frames[c], reps[c], R, t, i, pts[-lib.window:] if forward else pts[:lib.window])
+        trees[forward] = tree
+    fwd, bwd = trees[True], trees[False]
+    tw = 0.5 / 300
+    for forward, tree, other in ((True, fwd, bwd), (False, bwd, fwd)):
+        for q in range(tree.n):  # every node of one tree (the root among them) against the other
+            others = np.arange(other.n)
+            want = (_numpy_join_costs(fwd, bwd, np.full(other.n, q), others, lib.window, tw) if forward
+                    else _numpy_join_costs(fwd, bwd, others, np.full(other.n, q), lib.window, tw))
+            c, j = best_join(other.pos, other.frame, other.rep, other.win, other.n, tree.pos[q],
+                             float(tree.frame[q]), int(tree.rep[q]), tree.win[q], forward, tw)
+            assert j == int(np.argmin(want)) and c == want.min()
+    # two roots do not join
+    c, _ = best_join(bwd.pos, bwd.frame, bwd.rep, bwd.win, 1, fwd.pos[0], 0.0, -1, fwd.win[0], True, tw)
+    assert c == np.inf
+
+
 def test_style_deficit_is_the_largest_shortfall_of_the_plausibility_checks(maze_plan):
     """The planner's score of a path is the judged figures' own: at most 1 exactly when every
     climbing, KS and speed check of `featherfall inspect` passes, and equal to the largest check

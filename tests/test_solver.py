@@ -133,3 +133,39 @@ def test_an_interrupt_wrapped_by_a_compiled_call_is_recognised():
         assert _interrupt_in_chain(exc)
     assert not _interrupt_in_chain(SystemError("other"))
     assert not _interrupt_in_chain(None)
+
+
+def test_the_window_steps_preconditioner_is_a_time_smoothing_of_the_objects_gradient_alone():
+    """P = (I + λL)⁻¹ along time on the object particles' components (against the dense inverse),
+    the gas's unchanged, symmetric and positive semi-definite (so −P g is a descent direction),
+    a constant over time kept, and the exact constraints' masking applied after it."""
+    from featherfall.spacetime.constraints import Ball, ConstraintSet
+    from featherfall.spacetime.solver import time_smoother
+
+    rng = np.random.default_rng(0)
+    frames, lam = 12, 8.0
+    kind = np.array([0, 1, 1, 1, 0, 2, 2])  # two gas particles, objects of 3 and 2 particles
+    shape = (frames, len(kind), 3)
+    P = time_smoother(kind, frames, shape, lam)
+    L = np.diag(np.r_[1.0, np.full(frames - 2, 2.0), 1.0]) - np.eye(frames, k=1) - np.eye(frames, k=-1)
+    A = np.linalg.inv(np.eye(frames) + lam * L)
+    g, h = rng.normal(size=2 * np.prod(shape)), rng.normal(size=2 * np.prod(shape))
+    out = P(g)
+    for half in range(2):
+        gi = g[half * np.prod(shape):(half + 1) * np.prod(shape)].reshape(shape)
+        oi = out[half * np.prod(shape):(half + 1) * np.prod(shape)].reshape(shape)
+        np.testing.assert_allclose(oi[:, kind > 0], np.einsum("ij,jnc->inc", A, gi[:, kind > 0]), atol=1e-12)
+        np.testing.assert_array_equal(oi[:, kind == 0], gi[:, kind == 0])
+    assert g @ P(h) == pytest.approx(h @ P(g), rel=1e-12)
+    assert g @ P(g) > 0
+    const = np.tile(rng.normal(size=(1, len(kind), 3)), (frames, 1, 1))
+    flat = np.concatenate([const.ravel(), const.ravel()])
+    np.testing.assert_allclose(P(flat), flat, atol=1e-12)
+    # an exactly constrained centre keeps a zero gradient after the smoothing
+    members = [np.array([1, 2, 3]), np.array([5, 6])]
+    weights = [np.full(3, 1 / 3), np.full(2, 0.5)]
+    cs = ConstraintSet([Ball(0, 4, "position", np.zeros(3), 0.0)], members, weights)
+    Pc = time_smoother(kind, frames, shape, lam, cs, first=0)
+    gx = Pc(g)[:np.prod(shape)].reshape(shape)
+    np.testing.assert_allclose(weights[0] @ gx[4, members[0]], 0.0, atol=1e-12)
+    assert time_smoother(kind, frames, shape, 0.0)(g) is g  # λ = 0: plain gradient steps

@@ -1,4 +1,5 @@
-"""The inner step of the stylistic RRT (``StylisticRRT.plan``'s ``extend``) as one Numba call.
+"""The inner steps of the stylistic RRT (``StylisticRRT.plan``'s ``extend`` and ``consider``) as
+Numba calls: growing a tree by one branch, and the cheapest join of a new node with the other tree.
 
 Growing a tree by one branch toward a seed: the node nearest the seed in spacetime, every
 database segment that can follow it (forward tree) or precede it (backward tree) placed by the
@@ -8,8 +9,9 @@ it some 17 000 times for a maze; as NumPy on small arrays each call cost ~90 µs
 overhead, here a few.  A node at a root (no branch yet) is left to the caller, whose placements
 draw from the random stream.
 
-The arithmetic is that of the NumPy formulas it replaces, written out: products of 3-vectors and
-3 × 3 matrices summed in index order (tests/test_planning.py compares the two on random trees).
+The arithmetic is that of the NumPy formulas they replace, written out: products of 3-vectors and
+3 × 3 matrices, means and norms summed in index order, so the plans are bit for bit those of the
+NumPy formulas (tests/test_planning.py compares the two on random trees).
 """
 from __future__ import annotations
 
@@ -126,3 +128,56 @@ def extend_core(pos, frame, rep, R, t, n, seed, seed_frame, mpf, forward, frame_
             end_out[:] = ends[c]
             return node, r, fr[c], L
     return node, NONE, 0.0, 0
+
+
+@nb.njit(cache=True)
+def best_join(pos, frame, rep, win, n, q_pos, q_frame, q_rep, q_win, q_forward, tw):
+    """The cheapest join between a new node (q_*: position, frame, segment, window) of one tree
+    and the n nodes of the other; q_forward: the new node is the forward tree's.  Returns
+    (cost, index), the lower index among equal costs (+inf, 0 when no pair can join).
+
+    Two branches join by overlapping the forward branch's tail window with the backward
+    branch's head window.  Their difference D (w, 3) splits into a mean offset (a gap the
+    assembly closes) and a residual (a change of shape, direction or speed that no shift
+    removes): cost = rms(D - mean D) + |mean D| + tw × frame mismatch, tw the planner's metres
+    per frame of duration mismatch.  A root joins by its point alone (start -> first segment,
+    last segment -> goal); two roots do not join."""
+    w = win.shape[1]
+    best = np.inf
+    bj = 0
+    mean = np.empty(3)
+    for j in range(n):
+        if q_forward:
+            rf, rb = q_rep, rep[j]
+            ff, fb = q_frame, frame[j]
+        else:
+            rf, rb = rep[j], q_rep
+            ff, fb = frame[j], q_frame
+        if rf >= 0 and rb >= 0:
+            for a in range(3):
+                s = 0.0
+                for r in range(w):
+                    s += (q_win[r, a] - win[j, r, a]) if q_forward else (win[j, r, a] - q_win[r, a])
+                mean[a] = s / w
+            ss = 0.0
+            for r in range(w):
+                e = 0.0
+                for a in range(3):
+                    d = ((q_win[r, a] - win[j, r, a]) if q_forward else (win[j, r, a] - q_win[r, a])) - mean[a]
+                    e += d * d
+                ss += e
+            m2 = mean[0] * mean[0] + mean[1] * mean[1] + mean[2] * mean[2]
+            c = np.sqrt(ss / w) + np.sqrt(m2) + tw * abs(fb - (ff - (w - 1)))
+        elif rf >= 0 or rb >= 0:
+            d0 = q_pos[0] - pos[j, 0]
+            d1 = q_pos[1] - pos[j, 1]
+            d2 = q_pos[2] - pos[j, 2]
+            if not q_forward:
+                d0, d1, d2 = -d0, -d1, -d2
+            c = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) + tw * abs(fb - ff)
+        else:
+            c = np.inf
+        if c < best:
+            best = c
+            bj = j
+    return best, bj

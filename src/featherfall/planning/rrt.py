@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .extend import ROOT, extend_core
+from .extend import ROOT, best_join, extend_core
 from .library import SegmentLibrary
 from .problem import PortionProblem
 
@@ -141,38 +141,6 @@ class StylisticRRT:
         t = tree.pos[i][None] - last
         return reps, t, tree.frame[i] - (self.lib.lengths[reps] - 1), R, t
 
-    # -- connection between the trees --------------------------------------------------------
-    def _join_costs(self, fwd: _Tree, bwd: _Tree, fi: np.ndarray, bi: np.ndarray, prob: PortionProblem):
-        """Cost of joining forward nodes fi with backward nodes bi (equal-length index arrays).
-
-        Two branches join by overlapping the forward branch's tail window with the backward
-        branch's head window.  Their difference D (w, 3) splits into a mean offset (a gap the
-        assembly spreads over all connections) and a residual (a change of shape, direction
-        or speed that no shift removes):  cost = rms(D - mean D) + |mean D| + time term, the
-        time term charging ``time_weight`` metres for a duration mismatch of the whole portion.
-        A root joins by its point alone (start -> first segment, last segment -> goal).
-        """
-        w = self.lib.window
-        tw = self.time_weight / prob.frames
-        rf, rb = fwd.rep[fi], bwd.rep[bi]
-        cost = np.full(len(fi), np.inf)
-        m = (rf >= 0) & (rb >= 0)
-        if m.any():
-            d = fwd.win[fi[m]] - bwd.win[bi[m]]
-            mean = d.mean(axis=1)
-            resid = np.sqrt(np.mean(np.sum((d - mean[:, None]) ** 2, axis=2), axis=1))
-            dt = np.abs(bwd.frame[bi[m]] - (fwd.frame[fi[m]] - (w - 1)))
-            cost[m] = resid + np.linalg.norm(mean, axis=1) + tw * dt
-        m = (rf >= 0) & (rb < 0)  # forward branch straight to the goal
-        if m.any():
-            cost[m] = (np.linalg.norm(fwd.pos[fi[m]] - bwd.pos[bi[m]], axis=1)
-                       + tw * np.abs(bwd.frame[bi[m]] - fwd.frame[fi[m]]))
-        m = (rf < 0) & (rb >= 0)  # the start straight into a backward branch
-        if m.any():
-            cost[m] = (np.linalg.norm(fwd.pos[fi[m]] - bwd.pos[bi[m]], axis=1)
-                       + tw * np.abs(bwd.frame[bi[m]] - fwd.frame[fi[m]]))
-        return cost
-
     # -- the planner ---------------------------------------------------------------------------
     def plan(self, prob: PortionProblem) -> RRTResult:
         t0 = time.perf_counter()
@@ -191,16 +159,14 @@ class StylisticRRT:
         tube_bias = self.tube_bias if ws.valid_polyline(np.stack([prob.start, prob.goal])) \
             else self.tube_bias / 3
 
+        tw = self.time_weight / prob.frames  # metres per frame of duration mismatch
+
         def consider(tree_new, idx, other, forward):
             nonlocal best
-            others = np.arange(other.n)
-            if forward:
-                c = self._join_costs(tree_new, other, np.full(other.n, idx), others, prob)
-            else:
-                c = self._join_costs(other, tree_new, others, np.full(other.n, idx), prob)
-            j = int(np.argmin(c))
-            if c[j] < best[0]:
-                best = (float(c[j]), idx, j) if forward else (float(c[j]), j, idx)
+            c, j = best_join(other.pos, other.frame, other.rep, other.win, other.n, tree_new.pos[idx],
+                             float(tree_new.frame[idx]), int(tree_new.rep[idx]), tree_new.win[idx], forward, tw)
+            if c < best[0]:
+                best = (float(c), idx, int(j)) if forward else (float(c), int(j), idx)
 
         consider(fwd, 0, bwd, True)  # a start already at the goal
 

@@ -116,6 +116,9 @@ class OptimiseOptions:
     # business (E_x, E_v), not a roughness of the air's velocity field (docs/design.md); False: every
     # particle against all its neighbours, objects included (the paper's Eq. 4 read literally)
     smooth_air_only: bool = True
+    # the window steps' preconditioner on the objects' gradient, (I + λL)⁻¹ along time (time_smoother):
+    # λ in frames², 0: plain gradient steps
+    time_smoothing: float = 8.0
 
     def __post_init__(self) -> None:
         if self.method not in ("pgd", "lbfgs"):
@@ -455,8 +458,10 @@ def _misfit(needed: np.ndarray, field: list[np.ndarray] | None) -> float:
     return float(sum(np.sum((needed[j] - field[j]) ** 2) for j in range(1, len(needed))))
 
 
-def _lbfgs_direction(g: np.ndarray, hist: list) -> np.ndarray:
-    """The two-loop recursion: −H g from the stored (s, y) pairs."""
+def _lbfgs_direction(g: np.ndarray, hist: list, precond: Callable[[np.ndarray], np.ndarray] | None = None
+                     ) -> np.ndarray:
+    """The two-loop recursion: −H g from the stored (s, y) pairs; ``precond`` (a symmetric
+    positive definite P) makes the initial inverse Hessian γP instead of γI."""
     q = g.copy()
     coeffs = []
     for s, y in reversed(hist):
@@ -465,7 +470,10 @@ def _lbfgs_direction(g: np.ndarray, hist: list) -> np.ndarray:
         q -= a * y
         coeffs.append((rho, a, s, y))
     s, y = hist[-1]
-    q *= float(s @ y) / float(y @ y)
+    if precond is None:
+        q *= float(s @ y) / float(y @ y)
+    else:
+        q = precond(q) * (float(s @ y) / float(y @ precond(y)))
     for rho, a, s, y in reversed(coeffs):
         q += (a - rho * float(y @ q)) * s
     return -q
@@ -485,6 +493,40 @@ class _Totals:
     @property
     def value(self) -> float:
         return self.obj.weighted(self.parts)
+
+
+def time_smoother(kind: np.ndarray, frames: int, shape: tuple, lam: float, cs: ConstraintSet | None = None,
+                  first: int = 0) -> Callable[[np.ndarray], np.ndarray]:
+    """The window steps' preconditioner P: on the object particles' components of a flat
+    [positions, velocities] gradient of ``frames`` frames, (I + λL)⁻¹ along time (L the
+    second-difference Laplacian with free ends, a banded solve); the gas's components unchanged;
+    then the exact constraints' masking (``cs``), so P stays symmetric positive semi-definite and
+    −P g a descent direction.  A first-order step moves each frame by its own gradient, which at
+    30 fps puts frame-to-frame noise of a fraction of a millimetre on the paths — invisible, but
+    the turning-angle curvature multiplies it by 1/step² (docs/design.md)."""
+    from scipy.linalg import solve_banded
+
+    objects = np.flatnonzero(np.asarray(kind) > 0)
+    if lam <= 0 or frames < 3 or len(objects) == 0:
+        return lambda g: g
+    ab = np.zeros((3, frames))
+    ab[0, 1:] = -lam
+    ab[2, :-1] = -lam
+    ab[1] = 1 + 2 * lam
+    ab[1, [0, -1]] = 1 + lam
+    size = int(np.prod(shape))
+
+    def apply(g: np.ndarray) -> np.ndarray:
+        out = g.copy()
+        parts = [out[:size].reshape(shape), out[size:].reshape(shape)]
+        for part in parts:
+            sub = part[:, objects].reshape(frames, -1)
+            part[:, objects] = solve_banded((1, 1), ab, sub).reshape(frames, len(objects), 3)
+        if cs is not None:
+            cs.mask_gradient(parts[0], parts[1], first=first)
+        return out
+
+    return apply
 
 
 def _window_stage(obj: Objective, cs: ConstraintSet, X, V, a: int, b: int, opts: OptimiseOptions, steps: int,
@@ -518,20 +560,21 @@ def _window_stage(obj: Objective, cs: ConstraintSet, X, V, a: int, b: int, opts:
     g = np.concatenate([gX.ravel(), gV.ravel()])
     # first step: the one that would halve this window's cost if it were linear along −g
     # (E is a sum of squares, so E/|g|² is the Gauss-Newton scale), then backtracking
-    alpha = 0.5 * e / max(float(g @ g), 1e-300)
+    P = time_smoother(obj.p.kind, b - a + 1, Xw.shape, opts.time_smoothing, cs, a)
+    alpha = 0.5 * e / max(float(g @ P(g)), 1e-300)
     hist: list[tuple[np.ndarray, np.ndarray]] = []
     for _ in range(steps):
         if stop():
             break
         if opts.method == "lbfgs" and hist:
-            d = _lbfgs_direction(g, hist)
+            d = _lbfgs_direction(g, hist, P)
             if float(d @ g) >= 0:
-                d, hist = -g, []
+                d, hist = -P(g), []
                 step = alpha
             else:
                 step = 1.0
         else:
-            d, step = -g, alpha
+            d, step = -P(g), alpha
         first_try, accepted = True, False
         for _ in range(opts.max_backtracks):
             Xn, Vn = cs.project(Xw + step * d[:size].reshape(Xw.shape), Vw + step * d[size:].reshape(Vw.shape),
@@ -550,7 +593,7 @@ def _window_stage(obj: Objective, cs: ConstraintSet, X, V, a: int, b: int, opts:
         y = gn - g
         sy = float(s_vec @ y)
         if sy > 1e-16 * float(s_vec @ s_vec):  # positive curvature: a Barzilai-Borwein step, an L-BFGS pair
-            alpha = sy / float(y @ y)
+            alpha = sy / float(y @ P(y))
             hist.append((s_vec, y))
             hist = hist[-opts.memory:]
         elif opts.method == "pgd" or not hist:
