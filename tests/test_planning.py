@@ -304,22 +304,14 @@ def _numpy_extend(rrt, tree, forward, seed, seed_frame, bound, ws):
     return node, -1, None, None, None, None
 
 
-@pytest.mark.parametrize("forward", [True, False])
-def test_compiled_extension_step_agrees_with_the_numpy_formulas(forward):
-    from featherfall.database.store import MotionDatabase, shipped_database
-    from featherfall.geometry import Box, Workspace
-    from featherfall.planning.extend import extend_core
-    from featherfall.planning.library import SegmentLibrary
-    from featherfall.planning.rrt import StylisticRRT, _Tree
+def _random_tree(rrt, forward, root, frame, n, rng):
+    """A tree of ``n`` random placements grown from ``root`` (valid or not: the tests compare
+    only the compiled steps' arithmetic with the NumPy formulas on it)."""
+    from featherfall.planning.rrt import _Tree
 
-    lib = SegmentLibrary.from_database(MotionDatabase.load(shipped_database("feather")))
-    rrt = StylisticRRT(lib)
-    ws = Workspace(np.zeros(3), np.full(3, 4.0), [Box((1.6, 0.0, 0.0), (1.8, 4.0, 2.5))], 0.05, 0.03)
-    rng = np.random.default_rng(7 if forward else 8)
-    root = [0.6, 3.5, 0.6] if forward else [2.8, 0.4, 3.0]
-    tree = _Tree(np.array(root), 0.0 if forward else 299.0, lib.window)
-    # grow a tree of random placements (valid or not: only the step's arithmetic is compared)
-    while tree.n < 60:
+    lib = rrt.lib
+    tree = _Tree(np.array(root, float), frame, lib.window)
+    while tree.n < n:
         i = int(rng.integers(tree.n))
         if tree.rep[i] < 0:
             reps, ends, frames, Rs, ts = rrt._root_candidates(tree, i, forward, rng)
@@ -330,6 +322,23 @@ def test_compiled_extension_step_agrees_with_the_numpy_formulas(forward):
         R, t = place(c)
         pts = rrt._world(reps[c], R, t)
         tree.add(ends[c], frames[c], reps[c], R, t, i, pts[-lib.window:] if forward else pts[:lib.window])
+    return tree
+
+
+@pytest.mark.parametrize("forward", [True, False])
+def test_compiled_extension_step_agrees_with_the_numpy_formulas(forward):
+    from featherfall.database.store import MotionDatabase, shipped_database
+    from featherfall.geometry import Box, Workspace
+    from featherfall.planning.extend import extend_core
+    from featherfall.planning.library import SegmentLibrary
+    from featherfall.planning.rrt import StylisticRRT
+
+    lib = SegmentLibrary.from_database(MotionDatabase.load(shipped_database("feather")))
+    rrt = StylisticRRT(lib)
+    ws = Workspace(np.zeros(3), np.full(3, 4.0), [Box((1.6, 0.0, 0.0), (1.8, 4.0, 2.5))], 0.05, 0.03)
+    rng = np.random.default_rng(7 if forward else 8)
+    root = [0.6, 3.5, 0.6] if forward else [2.8, 0.4, 3.0]
+    tree = _random_tree(rrt, forward, root, 0.0 if forward else 299.0, 60, rng)
     bound = 320.0 if forward else -20.0
     ptr, idx = rrt._succ_csr if forward else rrt._pred_csr
     R_out, t_out, end_out = np.empty((3, 3)), np.empty(3), np.empty(3)
@@ -378,27 +387,13 @@ def test_compiled_join_agrees_with_the_numpy_formulas():
     from featherfall.database.store import MotionDatabase, shipped_database
     from featherfall.planning.extend import best_join
     from featherfall.planning.library import SegmentLibrary
-    from featherfall.planning.rrt import StylisticRRT, _Tree
+    from featherfall.planning.rrt import StylisticRRT
 
     lib = SegmentLibrary.from_database(MotionDatabase.load(shipped_database("feather")))
     rrt = StylisticRRT(lib)
     rng = np.random.default_rng(3)
-    trees = {}
-    for forward, root, f0 in ((True, [0.6, 3.5, 0.6], 0.0), (False, [2.8, 0.4, 3.0], 299.0)):
-        tree = _Tree(np.array(root), f0, lib.window)
-        while tree.n < 40:  # random placements, as in the extension test
-            i = int(rng.integers(tree.n))
-            if tree.rep[i] < 0:
-                reps, ends, frames, Rs, ts = rrt._root_candidates(tree, i, forward, rng)
-                place = lambda c: (Rs[c], ts[c])  # noqa: E731
-            else:
-                reps, ends, frames, place = _numpy_candidates(lib, tree, i, forward)
-            c = int(rng.integers(len(reps)))
-            R, t = place(c)
-            pts = rrt._world(reps[c], R, t)
-            tree.add(ends[c], frames[c], reps[c], R, t, i, pts[-lib.window:] if forward else pts[:lib.window])
-        trees[forward] = tree
-    fwd, bwd = trees[True], trees[False]
+    fwd = _random_tree(rrt, True, [0.6, 3.5, 0.6], 0.0, 40, rng)
+    bwd = _random_tree(rrt, False, [2.8, 0.4, 3.0], 299.0, 40, rng)
     tw = 0.5 / 300
     for forward, tree, other in ((True, fwd, bwd), (False, bwd, fwd)):
         for q in range(tree.n):  # every node of one tree (the root among them) against the other
