@@ -158,6 +158,9 @@ class StylisticRRT:
         # the straight way blocked (a wall between start and goal): explore more, the tube less
         tube_bias = self.tube_bias if ws.valid_polyline(np.stack([prob.start, prob.goal])) \
             else self.tube_bias / 3
+        d = prob.goal - prob.start
+        tube_sd = self.tube_width + 0.25 * float(np.hypot(d[0], d[2]))
+        tube_scale = np.array([1.0, 0.5, 1.0])
 
         tw = self.time_weight / prob.frames  # metres per frame of duration mismatch
 
@@ -181,7 +184,7 @@ class StylisticRRT:
             ptr, idx = self._succ_csr if forward else self._pred_csr
             bound = prob.goal_frame + slack if forward else prob.start_frame - slack
             node, rep, frame, length = extend_core(
-                tree.pos, tree.frame, tree.rep, tree.R, tree.t, tree.n, np.asarray(seed, float),
+                tree.pos, tree.frame, tree.rep, tree.R, tree.t, tree.n, seed,
                 float(seed_frame), mpf, forward, float(bound), rot, trans, end_pos, self._lengths,
                 lib.window, ptr, idx, self._shape_ptr, self._shape_pts, self.candidates_tried, *geo,
                 R_out, t_out, end_out, pts_out)
@@ -230,9 +233,7 @@ class StylisticRRT:
                 # would fall, Gaussian about it (tube_width plus a quarter of the horizontal distance)
                 u = rng.uniform()
                 line = (1 - u) * prob.start + u * prob.goal
-                d = prob.goal - prob.start
-                sd = self.tube_width + 0.25 * float(np.hypot(d[0], d[2]))
-                seed = np.clip(line + rng.normal(0.0, sd, 3) * np.array([1.0, 0.5, 1.0]), lo, hi)
+                seed = np.minimum(np.maximum(line + rng.normal(0.0, tube_sd, 3) * tube_scale, lo), hi)
                 seed_frame = prob.start_frame + u * (prob.goal_frame - prob.start_frame)
             else:
                 seed = lo + (hi - lo) * rng.random(3)  # rng.uniform(lo, hi), bit for bit, without its overhead
