@@ -195,8 +195,7 @@ def _styled_portion(lib: SegmentLibrary, rrt: StylisticRRT, problems: list[tuple
     first reached path whose :meth:`SegmentLibrary.style_deficit`, pooled with the portions
     planned ``before`` it, is at most :data:`STYLE_ACCEPT` is kept; failing that, the problem
     of the most stylish path so far again from fresh seeds, up to ``rounds`` rounds in all
-    (default :data:`STYLE_TRIES`), and
-    the most stylish reached path kept.  The planner gives an object's last moving portion
+    (default :data:`STYLE_TRIES`), and the most stylish reached path kept.  The planner gives an object's last moving portion
     (its landing, or its fall after the last constraint) every round and the others one: the
     statistics of a path judged before the portions after it are known misjudge it (a helix
     scene's first portion, climbing in 14 % of its frames where the whole path climbs in 8 %,
@@ -403,6 +402,11 @@ def plan_scene(scene: Scene, db_path: str | Path | None = None, *, workers: int 
     db = MotionDatabase.load(path)
     if db.style != scene.style:
         raise PlanningError(f"database {path} holds style {db.style!r} but the scene asks for {scene.style!r}")
+    from ..motion.plausibility import database_reference, ground_of, measure, prescribed_frames
+
+    # the style reference that every object's planning (SegmentLibrary.style_reference) and the
+    # report read: made here once, so worker processes load it from the disk cache
+    reference = database_reference(str(path))
     t_load = time.perf_counter()
     n = len(scene.objects)
     jobs = [(scene, i, time_limit) for i in range(n)]
@@ -446,10 +450,8 @@ def plan_scene(scene: Scene, db_path: str | Path | None = None, *, workers: int 
     report = build_report(scene, db, plans, positions, velocities,
                           timings={"load_database": t_load - t0, "plan": t_plan - t_load},
                           lib=lib if lib is not None else SegmentLibrary.from_database(db))
-    from ..motion.plausibility import database_reference, ground_of, measure, prescribed_frames
-
     names = [p.name for p in plans]
-    entry, _ = measure(positions, float(scene.fps), ground_of(scene), names, database_reference(str(path)),
+    entry, _ = measure(positions, float(scene.fps), ground_of(scene), names, reference,
                        models=[o.model for o in scene.objects], prescribed=prescribed_frames(scene, names))
     report["plausibility"] = {"plan.npz": {"file": "plan.npz", **entry, "database": str(path)}}
     report["timings"]["report"] = time.perf_counter() - t_plan
