@@ -1,6 +1,7 @@
 """Benchmark: the paper-scale spacetime optimisation (§7, Fig. 6) end to end.
 
-    python benchmarks/optimize_paper.py [--outer 3] [--iterations 1] [--object-rounds 3] [--window 30] [--out DIR]
+    python benchmarks/optimize_paper.py [--outer 3] [--iterations 1] [--object-rounds 3] [--window 30]
+        [--no-style-guard] [--out DIR]
 
 Scene ``scenes/letters25.toml``: 25 leaves of 5 particles (125 object particles) with 2744 gas
 particles (the paper: 2500 + 125), 300 frames, let go over 3 s and landing to spell "HI" on the
@@ -9,7 +10,8 @@ scene, then runs ``featherfall optimize``'s own code path (``run_optimisation``)
 JSON line with: wall time, peak memory, iterations, E and each term before and after, the SPH
 residual drop (E_x and E_v together, as weighted in E), every keyframe error, how far objects
 moved from their planned paths (max and mean), the group coherence before and after, the
-optimised field's size at the objects and the gas, and the optimised path's plausibility checks.
+optimised field's size at the objects and the gas, the style guard's scores and cuts, and the
+optimised path's plausibility checks.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ def main() -> None:
     ap.add_argument("--object-rounds", type=int, default=OptimiseOptions.object_rounds)
     ap.add_argument("--path-radius", type=float, default=OptimiseOptions.path_radius)
     ap.add_argument("--path-growth", type=float, default=OptimiseOptions.path_growth)
+    ap.add_argument("--no-style-guard", action="store_true", help="let the iterates leave the style (the former default)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     scene = load_scene(ROOT / "scenes" / "letters25.toml")
@@ -52,7 +55,7 @@ def main() -> None:
     t_plan = time.perf_counter() - t0
     opts = OptimiseOptions(method=args.method, outer=args.outer, iterations=args.iterations, window=args.window,
                            object_rounds=args.object_rounds, path_radius=args.path_radius,
-                           path_growth=args.path_growth)
+                           path_growth=args.path_growth, style_guard=not args.no_style_guard)
 
     def progress(d):
         print(f"  {time.perf_counter() - t0:7.1f} s  pass {d['outer'] + 1}  iteration {d['iteration']}  "
@@ -82,7 +85,7 @@ def main() -> None:
         "moved_from_plan_mean_m": float(moved.mean()), "coherence_before": sec["coherence_before"],
         "coherence_after": sec["coherence_after"], "vortices": len(sec["vortices"]),
         "wind": sec.get("wind"), "accepted_object_steps": sec.get("accepted_object_steps"), "converged": sec.get("converged"), "accepted_rollouts": sec["accepted_rollouts"],
-        "rejected_steps": sec["rejected_steps"], "notes": sec["notes"], "nproc": os.cpu_count(),
+        "rejected_steps": sec["rejected_steps"], "style_guard": sec.get("style_guard"), "notes": sec["notes"], "nproc": os.cpu_count(),
         "field_objects": sec["field"]["objects"], "field_gas_p99": sec["field"]["gas"]["total"]["p99"],
         "plausibility": [(c["name"], c["value"], c["passed"]) for c in
                          json.loads((out / "report.json").read_text())["plausibility"]["optimized.npz"]["checks"]],

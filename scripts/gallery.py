@@ -151,7 +151,8 @@ def plausibility_summary(rep: dict) -> dict:
                        angular_speed_median=o["orientation"].get("angular_speed_median"),
                        sway_rms_m=o["orientation"].get("sway_rms_m"))
         if sec.get("field"):
-            fig.update(field_p99_objects=sec["field"]["objects"]["total"]["p99"], vortices=sec["field"]["vortices"])
+            fig.update(field_p99_objects=sec["field"]["objects"]["total"]["p99"], vortices=sec["field"]["vortices"],
+                       plan_vortex_stretches_1s=sec["field"].get("plan_vortex_stretches_1s"))
         out[f] = {"reference": sec["reference"]["description"], "passed": sec["passed"], "figures": fig,
                   "checks": [{k: c[k] for k in ("name", "value", "limit", "passed")} for c in sec["checks"]]}
     return out
@@ -200,6 +201,12 @@ def write_readme(dest: Path, summary: dict) -> None:
                 flut = [cks[k] for k in ("tilt frequency (Hz)", "median angular speed (rad/s)") if k in cks]
                 fl = ", ".join(f"{'✓' if c['passed'] else '✗'} {_fmt(c['value'])}" for c in flut) or "–"
                 lines.append(f"| {f} | {e['reference']} | " + " | ".join(cells) + f" | {fl} |")
+            fld = (pl.get("optimized.npz") or {}).get("figures") or {}
+            if fld.get("field_p99_objects") is not None:
+                nv, ns = fld["vortices"], fld.get("plan_vortex_stretches_1s")
+                lines += ["", f"Optimised force field at the objects: p99 {fld['field_p99_objects']:.3g} m/s² "
+                          f"(goal ≤ 2.5); vortices kept: {nv}; the plan's vortex stretches of 1 s or more: "
+                          f"{_fmt(ns)}."]
             lines += ["", f"![{name}: plausibility]({name}_plausibility.png)", ""]
     extra = dest / "README.extra.md"
     if extra.exists():  # hand-written sections (figures made elsewhere) kept at the end

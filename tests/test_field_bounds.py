@@ -219,3 +219,79 @@ def test_cap_field_scales_the_whole_field_to_its_p99_bound(small):
     after = field_statistics(prob, X, vs, wd)["objects"]["total"]["p99"]
     assert after == pytest.approx(0.5 * before, rel=1e-9)
     assert vs[0].strength == pytest.approx(0.5 * vortex.strength) and np.allclose(wd.values, 0.5 * wind.values)
+
+
+def test_a_vortex_fit_whose_iterations_run_out_is_kept_when_it_explains_the_force(small, monkeypatch):
+    """Along a vortex stretch the needed force is a known vortex's and a swaying rest. A fit cut short after a few
+    evaluations (least_squares reports no success, as on the gallery's single-feather scenes at
+    its 400) still explains most of the force and stays within its bounds: the vortex stage keeps
+    it where no fit converged, along a stretch of at least a second. It used to drop every fit
+    that had not converged, so those scenes kept no vortex."""
+    import dataclasses
+
+    from featherfall.fields import ForceField
+    from featherfall.spacetime import solver as S
+
+    scene, prob = small
+    X, V = prob.constraints.project(prob.X0, prob.V0)
+    ann = np.zeros_like(prob.annotations)
+    ann[10:50, 0] = 1
+    p = dataclasses.replace(prob, annotations=ann)
+    c = prob.centres(X)[30, 0]
+    truth = SpacetimeVortex(tuple(c + [0.3, -1.0, 0.0]), tuple(c + [0.3, 1.0, 0.0]), 4 * math.pi * 0.4 * 2.0,
+                            core_radius=0.4)
+    field = ForceField([truth], [])
+    dt = prob.params.dt_frame
+    forces = np.zeros_like(X)
+    idx = prob.members[0]
+    for j in range(len(X)):
+        forces[j, idx] = field.evaluate(X[j, idx], j * dt) + np.sin(0.3 * j + np.arange(3))  # and what it leaves
+    real = S.fit_vortex
+    fits = []
+
+    def short(*a, **k):
+        fits.append(real(*a, **{**k, "max_nfev": 10}))
+        return fits[-1]
+
+    monkeypatch.setattr(S, "fit_vortex", short)
+    kept = S.fit_vortices(p, X, V, OptimiseOptions(), None, forces=forces)
+    assert len(fits) == 1 and not fits[0].success
+    assert fits[0].relative_residual < 0.8, fits[0].relative_residual
+    assert len(kept) == 1 and kept[0] == fits[0].vortex
+    assert peak_acceleration(kept[0]) <= OptimiseOptions().vortex_peak + 1e-9
+    # along a stretch shorter than a second a fit cut short is not kept
+    ann[:] = 0
+    ann[10:30, 0] = 1
+    fits.clear()
+    assert S.fit_vortices(dataclasses.replace(prob, annotations=ann), X, V, OptimiseOptions(), None,
+                          forces=forces) == []
+    assert len(fits) == 1 and not fits[0].success and fits[0].relative_residual < 0.98
+
+
+def test_vortex_selection_keeps_the_vortex_the_objects_need_and_drops_one_that_only_disturbs_them():
+    """The needed force at a row of particles is vortex A's field: of the candidates A, a vortex
+    B elsewhere (whose field only adds to the misfit there) and A again at half strength, the
+    selection keeps A alone; the best candidate is kept even when it does not help."""
+    from featherfall.spacetime.solver import external_field, select_vortices
+
+    F, dt = 12, 1 / 30
+    t = np.linspace(0, 1, 8)
+    row = np.stack([1.0 + t, 1.0 + 0 * t, 1.0 + 0.2 * t], axis=1)
+    X = np.repeat(row[None], F, axis=0) + np.linspace(0, 0.1, F)[:, None, None]
+    A = SpacetimeVortex((1.5, 0.0, 1.4), (1.5, 2.0, 1.4), 3.0, core_radius=0.3)
+    B = SpacetimeVortex((0.5, 1.0, 0.0), (0.5, 1.0, 2.0), -4.0, core_radius=0.3)
+    half = SpacetimeVortex(A.p1, A.p2, 0.5 * A.strength, core_radius=0.3)
+    needed = np.zeros_like(X)
+    needed[1:] = np.stack(external_field([A], X, dt)[1:])
+
+    def misfit(vs):
+        f = np.stack(external_field(vs, X, dt)[1:]) if vs else 0.0
+        return float(np.sum((needed[1:] - f) ** 2))
+
+    kept = select_vortices([B, half, A], needed, X, dt)
+    assert kept == [A]
+    assert misfit(kept) == pytest.approx(0.0, abs=1e-20) and misfit([B]) > misfit([])
+    assert select_vortices([B, half], needed, X, dt) == [half]
+    # the best is kept whatever its gain (the vortices first); the others only if they help
+    assert select_vortices([B], needed, X, dt) == [B]
+    assert select_vortices([], needed, X, dt) == []

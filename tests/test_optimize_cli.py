@@ -42,6 +42,14 @@ def test_optimize_writes_the_plan_layout_and_the_report(planned, tmp_path):
     assert sec["cost"][-1] <= sec["cost"][0]
     assert all(c["satisfied"] for c in sec["constraints"])
     assert not (out / "optimize.checkpoint.npz").exists()
+    # the style guard held the optimised path within the plausibility goals (or the plan's score)
+    g = sec["style_guard"]
+    from featherfall.spacetime.solver import OptimiseOptions
+
+    assert g["limit"] == max(OptimiseOptions().style_guard_limit, g["plan"], g["start"]) and g["final"] <= g["limit"]
+    judged = json.loads((out / "report.json").read_text())["plausibility"]["optimized.npz"]
+    assert judged["passed"] or g["limit"] > 1.0
+    assert isinstance(sec["field"]["plan_vortex_stretches_1s"], int)
 
 
 def test_a_plan_of_another_scene_is_refused(planned, tmp_path):

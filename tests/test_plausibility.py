@@ -116,16 +116,21 @@ def test_ks_equals_scipys_two_sample_statistic(seed):
     assert pl.ks_statistic(a, b) == pytest.approx(stats.ks_2samp(a, b).statistic, abs=1e-12)
 
 
-def test_measure_against_the_motion_itself_passes_and_a_slow_fall_fails_the_speed_goal():
-    rng = np.random.default_rng(0)
+def _drifting_falls(n, seed, spread, dx, sway, period, frames):
+    """n falls (frames, n, 3) with a gentle horizontal drift, and themselves as the reference."""
+    rng = np.random.default_rng(seed)
     paths = []
-    for i in range(6):  # falls with a gentle horizontal drift
-        p = _fall(speed=1.2 + 0.1 * rng.normal(), x=1.0 + 0.2 * i)
-        p[:, 2] += 0.2 * np.sin(np.arange(len(p)) / 20 + i)
-        paths.append(p[:100])
+    for i in range(n):
+        p = _fall(speed=1.2 + spread * rng.normal(), x=1.0 + dx * i)
+        p[:, 2] += sway * np.sin(np.arange(len(p)) / period + i)
+        paths.append(p[:frames])
     P = np.stack(paths, axis=1)
-    ref = pl.Reference("database", "the same paths", pl.Samples.pooled(
+    return P, pl.Reference("database", "the same paths", pl.Samples.pooled(
         [pl.object_samples(P[:, i], FPS, 0.0) for i in range(P.shape[1])]))
+
+
+def test_measure_against_the_motion_itself_passes_and_a_slow_fall_fails_the_speed_goal():
+    P, ref = _drifting_falls(6, 0, 0.1, 0.2, 0.2, 20, 100)
     sec, _ = pl.measure(P, FPS, 0.0, [f"o{i}" for i in range(6)], ref)
     assert sec["overall"]["ks"]["speed"] == 0.0 and sec["overall"]["ks"]["curvature"] == 0.0
     assert sec["passed"], sec["checks"]
@@ -135,6 +140,40 @@ def test_measure_against_the_motion_itself_passes_and_a_slow_fall_fails_the_spee
     names = {c["name"]: c for c in sec2["checks"]}
     assert not names["median speed / reference's"]["passed"]
     assert not sec2["passed"]
+
+
+def test_style_score_of_paths_is_the_largest_shortfall_of_measures_checks_with_prescribed_frames():
+    """The optimiser's style guard scores paths as the report judges them: the score equals the
+    largest of measure()'s climbing, KS and median-speed checks over their limits (climbing as the
+    excess over the reference's by the margin), prescribed frames left out alike, and is at most 1
+    exactly when they all pass."""
+    P, ref = _drifting_falls(5, 4, 0.15, 0.3, 0.25, 15, 110)
+    rng = np.random.default_rng(5)
+    score = pl.StyleScore(ref.samples)
+    prescribed = np.zeros(P.shape[:2], bool)
+    prescribed[20:50, 1] = True
+    seen = set()
+    for k in range(6):
+        Q = P.copy()
+        if k:  # slowed or sped up, shaken, or climbing: each case fails or passes a different check
+            t = np.clip(np.arange(len(P)) * rng.uniform(0.5, 1.6), 0, len(P) - 1)
+            Q = np.stack([[np.interp(t, np.arange(len(P)), P[:, i, j]) for j in range(3)] for i in range(5)]).T
+            Q = np.transpose(Q, (0, 2, 1)) + rng.normal(0, rng.uniform(0, 0.01), (len(P), 5, 3))
+            if k == 5:
+                Q[40:70, :, 1] += np.linspace(0, 0.6, 30)[:, None]
+        sec, _ = pl.measure(Q, FPS, 0.0, [f"o{i}" for i in range(5)], ref, prescribed=prescribed)
+        c = {x["name"]: x for x in sec["checks"]}
+        terms = [c["KS D of speed"]["value"] / pl.KS_LIMIT, c["KS D of curvature"]["value"] / pl.KS_LIMIT,
+                 (c["climbing share"]["value"] - ref.to_dict()["climbing_share"]) / pl.CLIMB_MARGIN,
+                 abs(c["median speed / reference's"]["value"] - 1) / pl.SPEED_TOLERANCE]
+        d = score.of_paths(Q, FPS, 0.0, prescribed)
+        assert d == pytest.approx(max(terms), rel=1e-9, abs=1e-12)
+        # the guard's score with a share of the speed goals: those terms over the share
+        half = pl.StyleScore(ref.samples, speed_share=0.5).of_paths(Q, FPS, 0.0, prescribed)
+        assert half == pytest.approx(max(terms[0] / 0.5, terms[1], terms[2], terms[3] / 0.5), rel=1e-9, abs=1e-12)
+        assert (d <= 1) == sec["passed"]
+        seen.add(sec["passed"])
+    assert seen == {True, False}
 
 
 def test_flutter_checks_apply_to_leaves_with_orientations():

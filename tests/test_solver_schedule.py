@@ -124,6 +124,57 @@ def test_the_trust_region_grows_while_candidates_go_as_modelled(tmp_path):
     assert moved[0.8] > 0.2
 
 
+def test_the_style_guard_keeps_every_accepted_iterate_within_the_style(tmp_path):
+    """A guard whose score binds (the leaf's largest departure from its plan over 8 cm): with it
+    every accepted iterate scores at most 1 and the object candidates are cut back to it, while
+    the same optimisation without it moves the leaf further; E still falls monotonically."""
+    prob = _glide_problem(tmp_path, velocity=(1.0, 1.0, 0.0))
+    planned = prob.centres(prob.X0)
+
+    def score(c):
+        return float(np.linalg.norm(c - planned, axis=2).max()) / 0.08
+
+    opts = OptimiseOptions(outer=1, object_rounds=3, object_min_gain=0.0, wind=False, path_radius=1.0,
+                           object_trust=0.05, object_trust_max=0.8, style_guard_limit=1.0)
+    free = optimise(prob, opts)
+    assert free.style_guard is None
+    assert score(prob.centres(free.X)) > 1.5
+    seen = []
+    res = optimise(prob, opts, style=score, on_iterate=lambda X, V, k: seen.append(score(prob.centres(X))))
+    assert seen and max(seen) <= 1.0
+    g = res.style_guard
+    assert g["limit"] == 1.0 and g["plan"] == 0.0 and g["final"] <= 1.0
+    assert g["cut_candidates"] + g["refused_candidates"] >= 1
+    assert res.accepted_object_steps >= 1 and np.all(np.diff(res.cost) <= 0)
+    # the option turns it off
+    off = optimise(prob, OptimiseOptions(**{**opts.__dict__, "style_guard": False}), style=score)
+    assert off.style_guard is None and score(prob.centres(off.X)) > 1.5
+    # a lower limit holds the leaf closer still
+    low = optimise(prob, OptimiseOptions(**{**opts.__dict__, "style_guard_limit": 0.5}), style=score)
+    assert low.style_guard["limit"] == 0.5 and score(prob.centres(low.X)) <= 0.5
+
+
+def test_the_style_guard_holds_the_window_steps_too(tmp_path):
+    """Window steps alone (no object stage): every accepted step keeps the guard's score within its
+    limit, which binds (the unguarded steps go beyond it)."""
+    prob = _glide_problem(tmp_path, velocity=(1.0, 1.0, 0.0))
+    planned = prob.centres(prob.X0)
+    opts = OptimiseOptions(outer=1, object_rounds=0, iterations=6, window=12, wind=False, path_radius=1.0,
+                           style_guard_limit=1.0)
+    free = optimise(prob, opts)
+    reach = float(np.linalg.norm(prob.centres(free.X) - planned, axis=2).max())
+    assert reach > 0
+
+    def score(c):
+        return float(np.linalg.norm(c - planned, axis=2).max()) / (0.5 * reach)
+
+    seen = []
+    res = optimise(prob, opts, style=score, on_iterate=lambda X, V, k: seen.append(score(prob.centres(X))))
+    assert seen and max(seen) <= 1.0
+    assert res.style_guard["refused_window_steps"] >= 1
+    assert np.all(np.diff(res.cost) <= 0)
+
+
 SMALL = feather_scene("small", 24, {"a": (1.5, 3.0, 1.5), "b": (2.5, 3.0, 2.5)},
                       constraint("a", 23, position=(1.6, 2.5, 1.7)) + constraint("b", 23, position=(2.4, 2.4, 2.6)),
                       seed=4)

@@ -364,6 +364,11 @@ def optimize_cmd(
                    f"(frames {bad['frames'][0]}-{bad['frames'][1]}) need {bad['required_speed']:.1f} m/s, more than "
                    f"{bad['v_max']:g} m/s: met exactly, but no physical motion can; best compromise written",
                    err=True)
+    g = sec.get("style_guard")
+    if g and (g["cut_candidates"] or g["refused_candidates"] or g["refused_window_steps"]):
+        typer.echo(f"style guard: kept the paths' style score at {g['final']:.3g} (limit {g['limit']:.3g}; the "
+                   f"plan's {g['plan']:.3g}): {g['cut_candidates']} object steps shortened, {g['refused_candidates']} "
+                   f"refused, {g['refused_window_steps']} window steps refused")
     state = "interrupted (best iterate written; rerun to resume)" if sec["interrupted"] else "done"
     typer.echo(f"wrote {out / 'optimized.npz'}: {state}; E {sec['cost'][0]:.6g} -> {sec['cost'][-1]:.6g} in "
                f"{sec['iterations']} iterations, max constraint error {sec['max_constraint_error']:.2e}, "
@@ -725,7 +730,8 @@ def inspect_cmd(
             o = field["objects"]
             con.print(f"{n}: field at the objects rms {o['total']['rms']:.3g}, p99 {o['total']['p99']:.3g}, max "
                       f"{o['total']['max']:.3g} m/s² (vortices' share {100 * o['vortex_share']:.0f} %, "
-                      f"{field['vortices']} vortices); at the gas p99 {field['gas']['total']['p99']:.3g} m/s²")
+                      f"{field['vortices']} vortices; the plan's vortex stretches of 1 s or more: "
+                      f"{field.get('plan_vortex_stretches_1s', '?')}); at the gas p99 {field['gas']['total']['p99']:.3g} m/s²")
         marks = ", ".join(f"{'✓' if c['passed'] else '✗'} {c['name']} {_fmt(c['value'])} (limit {_fmt(c['limit'])})"
                           for c in sec["checks"])
         con.print(f"{n}: {'all goals met' if sec['passed'] else 'goals not met'}: {marks}")

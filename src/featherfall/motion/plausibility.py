@@ -394,6 +394,48 @@ def checks(section: dict, reference: dict, *, orientation: bool = False) -> list
     return out
 
 
+class StyleScore:
+    """The plausibility goals of a motion folded into one number against a reference's samples:
+    the largest of the KS D of speed and of curvature over :data:`KS_LIMIT`, the climbing share's
+    excess over the reference's by :data:`CLIMB_MARGIN`, and the median speed's departure from the
+    reference's by :data:`SPEED_TOLERANCE`.  At most 1 exactly where :func:`checks` passes every
+    translation goal, and then the largest shortfall; 0 without an airborne frame.  The planner's
+    style rounds score candidate paths with it, the optimiser's style guard its iterates."""
+
+    def __init__(self, reference: Samples, speed_share: float = 1.0):
+        """``speed_share``: the share of the speed goals' tolerances (KS D of speed, median speed)
+        the score allows before 1 (the optimiser's guard keeps room for the flight's speeds)."""
+        self.speed = np.sort(np.asarray(reference.speed, float))
+        self.curvature = np.sort(np.asarray(reference.curvature, float))
+        self.climbing = float(np.mean(reference.climbing)) if len(reference.climbing) else 0.0
+        self.median = float(np.median(self.speed)) if len(self.speed) else 0.0
+        self.speed_share = float(speed_share)
+
+    def of_samples(self, s: Samples) -> float:
+        from .measures import ks_sorted
+
+        if len(s.speed) < 2:
+            return 0.0
+        k = self.speed_share
+        ds = ks_sorted(np.sort(s.speed), self.speed)
+        dc = ks_sorted(np.sort(s.curvature), self.curvature)
+        out = max(0.0, ds / (KS_LIMIT * k) if ds is not None else 0.0, dc / KS_LIMIT if dc is not None else 0.0)
+        out = max(out, (float(np.mean(s.climbing)) - self.climbing) / CLIMB_MARGIN)
+        m = float(np.median(s.speed))
+        if m > 0 and self.median > 0:
+            out = max(out, abs(m / self.median - 1) / (SPEED_TOLERANCE * k))
+        return float(out)
+
+    def of_paths(self, positions: np.ndarray, fps: float, ground: float,
+                 prescribed: np.ndarray | None = None) -> float:
+        """Score of objects' paths (frames, n, 3) m pooled, ``prescribed`` (frames, n) bool left out
+        (:func:`prescribed_frames`), as :func:`measure` samples them."""
+        P = np.asarray(positions, float)
+        items = [object_samples(P[:, i], fps, ground, None, None if prescribed is None else prescribed[:, i])
+                 for i in range(P.shape[1])]
+        return self.of_samples(Samples.pooled(items))
+
+
 def _has_orientations(orientations: np.ndarray | None) -> bool:
     if orientations is None:
         return False

@@ -110,37 +110,22 @@ class SegmentLibrary:
         return int(np.ceil(seconds * self.fps + 0.5 * ramp_frames * lack))
 
     @cached_property
-    def style_reference(self) -> tuple[np.ndarray, np.ndarray, float, float]:
-        """(sorted speeds, sorted curvatures, climbing share, median speed) of the database's own
-        trajectories: the plausibility reference (:func:`featherfall.motion.plausibility.database_reference`,
-        kept on disk between runs) that :meth:`style_deficit` scores candidate paths against."""
-        from ..motion.plausibility import database_reference
+    def style_reference(self):
+        """The plausibility reference's score (:class:`featherfall.motion.plausibility.StyleScore`)
+        of the database's own trajectories (:func:`featherfall.motion.plausibility.database_reference`,
+        kept on disk between runs) that :meth:`style_deficit` scores candidate paths with."""
+        from ..motion.plausibility import StyleScore, database_reference
 
-        r = database_reference(str(self.db.path)).samples
-        return (np.sort(r.speed), np.sort(r.curvature), float(np.mean(r.climbing)) if len(r.climbing) else 0.0,
-                float(np.median(r.speed)) if len(r.speed) else 0.0)
+        return StyleScore(database_reference(str(self.db.path)).samples)
 
     def style_deficit(self, paths: list[np.ndarray], ground: float) -> float:
         """How far paths ((frames, 3) m each; their samples pooled) are from the style, in units
-        of the plausibility goals (:mod:`featherfall.motion.plausibility`): the largest of the KS D
-        of speed and of curvature over the limit, the climbing share's excess over the
-        database's by the margin, and the median speed's departure from the database's by the
-        tolerance; at most 1 where the paths alone would meet every goal, 0 without an airborne
-        frame."""
-        from ..motion.measures import ks_sorted
-        from ..motion.plausibility import CLIMB_MARGIN, KS_LIMIT, SPEED_TOLERANCE, Samples, object_samples
+        of the plausibility goals (:class:`featherfall.motion.plausibility.StyleScore`): at most 1
+        where the paths alone would meet every goal, 0 without an airborne frame."""
+        from ..motion.plausibility import Samples, object_samples
 
         s = Samples.pooled([object_samples(np.asarray(p, float), self.fps, ground) for p in paths])
-        if len(s.speed) < 2:
-            return 0.0
-        speed, curv, climbing, median = self.style_reference
-        ks = [ks_sorted(np.sort(s.speed), speed), ks_sorted(np.sort(s.curvature), curv)]
-        out = max([d / KS_LIMIT for d in ks if d is not None] + [0.0])
-        out = max(out, (float(np.mean(s.climbing)) - climbing) / CLIMB_MARGIN)
-        m = float(np.median(s.speed))
-        if m > 0 and median > 0:
-            out = max(out, abs(m / median - 1) / SPEED_TOLERANCE)
-        return float(out)
+        return self.style_reference.of_samples(s)
 
     @property
     def k(self) -> int:

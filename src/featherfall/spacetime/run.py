@@ -26,7 +26,7 @@ from ..motion.measures import constraint_tolerance, measure_constraints
 from ..motion.report import update_report
 from ..scene import Scene
 from .problem import OptimisationProblem
-from .solver import OptimiseOptions, OptimiseResult, optimise
+from .solver import OptimiseOptions, OptimiseResult, _vortex_stretches, optimise
 
 CHECKPOINT = "optimize.checkpoint.npz"
 
@@ -111,6 +111,19 @@ def field_statistics(problem: OptimisationProblem, X: np.ndarray, vortices, wind
     return out
 
 
+def style_score(scene: Scene, plan_path: str | Path, names: list[str], speed_share: float = 1.0):
+    """The style guard's score (solver.StyleGuard): the objects' centres (frames, objects, 3) →
+    the plausibility goals' :class:`~featherfall.motion.plausibility.StyleScore` against the style
+    database the report measures the optimised path with, the scene's partial trajectories left
+    out as there; ``speed_share``: :class:`~featherfall.motion.plausibility.StyleScore`'s."""
+    from ..motion.plausibility import (StyleScore, database_reference, ground_of, prescribed_frames,
+                                       reference_database)
+
+    score = StyleScore(database_reference(str(reference_database(scene, plan_path))).samples, speed_share)
+    fps, ground, prescribed = scene.fps, ground_of(scene), prescribed_frames(scene, names)
+    return lambda centres: score.of_paths(centres, fps, ground, prescribed)
+
+
 def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, opts: OptimiseOptions | None = None,
                      *, gas_spacing: float | None = 4.0 / 14, particles_per_object: int = 5,
                      checkpoint_seconds: float = 120.0, progress=None, message=None) -> dict:
@@ -149,7 +162,9 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
     c0, v0 = _object_states(problem, problem.X0, problem.V0)
     before = group_coherence(c0, velocities_of(c0, scene.fps))
     res: OptimiseResult = optimise(problem, opts, progress=progress, start=start, start_outer=start_outer,
-                                   on_iterate=on_iterate, on_pass_end=on_pass_end)
+                                   on_iterate=on_iterate, on_pass_end=on_pass_end,
+                                   style=style_score(scene, plan_path, problem.names, opts.style_guard_speed)
+                                   if opts.style_guard else None)
     centres, cvel = _object_states(problem, res.X, res.V)
     q = np.zeros(centres.shape[:2] + (4,))
     q[..., 0] = 1.0
@@ -190,10 +205,13 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
         "rejected_steps": res.rejected_steps,
         "accepted_rollouts": res.accepted_rollouts,
         "notes": res.notes,
+        "style_guard": res.style_guard,
         "sph": {"c0": problem.params.c0, "h": problem.params.h, "substeps": problem.params.substeps,
                 "rho0": problem.params.rho0, "alpha": problem.params.alpha},
     }
     section["field"] = field_statistics(problem, res.X, res.vortices, res.wind)
+    # what the vortices answer to: the plan's vortex stretches of at least a second
+    section["field"]["plan_vortex_stretches_1s"] = len(_vortex_stretches(problem.annotations, int(round(scene.fps))))
     update_report(out, {"optimization": section})
     from ..motion.plausibility import record_plausibility, reference_database
 

@@ -33,7 +33,7 @@ import sys
 import threading
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -108,6 +108,7 @@ class OptimiseOptions:
     vortex_peak: float | None = 2.5
     wind_bound: float | None = 1.2
     vortices_first: bool = True  # §5: vortices where the plan has vortex stretches, the wind for the rest only
+    select_vortices: bool = True  # keep the fitted vortices that lower the misfit at every particle (select_vortices)
     # the whole field's 99th percentile at the object particles at most this (m/s²): overlapping
     # vortices, each within vortex_peak, and the wind can add up; the field is scaled down to it
     field_p99: float | None = 2.5
@@ -119,6 +120,15 @@ class OptimiseOptions:
     # the window steps' preconditioner on the objects' gradient, (I + λL)⁻¹ along time (time_smoother):
     # λ in frames², 0: plain gradient steps
     time_smoothing: float = 8.0
+    # the style guard (docs/design.md): with a style score given to optimise (run_optimisation gives
+    # the plausibility goals against the style database), no iterate is accepted whose objects'
+    # paths score above max(style_guard_limit, the plan's score); an object candidate that would is
+    # cut back.  style_guard_speed: the share of the speed goals (KS D of speed, median speed) the
+    # score lets the optimised path use, since the rotate stage's flight adds to the KS D of speed
+    # (docs/design.md: why 0.75)
+    style_guard: bool = True
+    style_guard_limit: float = 1.0
+    style_guard_speed: float = 0.75
 
     def __post_init__(self) -> None:
         if self.method not in ("pgd", "lbfgs"):
@@ -157,6 +167,7 @@ class OptimiseResult:
     accepted_fields: int = 0  # force-field refits that lowered E and were kept
     accepted_object_steps: int = 0  # object-stage candidates that lowered E and were kept
     converged: bool = False  # a pass with the final constraints lowered E by less than ``tol``
+    style_guard: dict | None = None  # the guard's limit, scores and cuts (None: no guard)
 
 
 class NeighbourOperators:
@@ -367,30 +378,72 @@ def _vortex_stretches(annotations: np.ndarray, min_len: int) -> list[tuple[int, 
 
 
 def fit_vortices(problem: OptimisationProblem, X: np.ndarray, V: np.ndarray, opts: OptimiseOptions,
-                 previous: list[SpacetimeVortex], forces: np.ndarray | None = None) -> list[SpacetimeVortex]:
+                 previous: dict | None = None, forces: np.ndarray | None = None) -> list[SpacetimeVortex]:
     """The vortex stage: one vortex per annotated stretch, fitted to the estimated forces on the
-    object's centre along it (warm-started from the previous pass's vortex of that stretch)."""
+    object's centre along it, kept when its fit converged and explains part of the force; where
+    none did, the best of the fits along stretches of at least a second whose iterations ran out
+    (docs/design.md).  ``previous``: the last pass's fits by stretch (object, first, last frame),
+    each fit's warm start, updated in place with this pass's."""
     stretches = _vortex_stretches(problem.annotations, opts.min_vortex_frames)
     if not stretches:
         return []
     F = forces if forces is not None else estimate_forces(X, V, problem.m, problem.kind, problem.params)
     dt = problem.params.dt_frame
-    out = []
-    for k, (o, a, b) in enumerate(stretches):
+    min_frames = int(round(problem.scene.fps))  # a second
+    out, cut_short = [], []
+    for o, a, b in stretches:
         idx, w = problem.members[o], problem.constraints.weights[o]
         frames = np.arange(max(a, 1), b + 1)
         pts = np.einsum("k,fkd->fd", w, X[frames][:, idx])
         force = np.einsum("k,fkd->fd", w, F[frames][:, idx])
         if len(frames) < 4 or not np.any(force):
             continue
-        init = previous[k] if k < len(previous) else None
+        init = previous.get((o, a, b)) if previous is not None else None
         try:
             fit = fit_vortex(pts, frames * dt, force, init=init, domain=problem.scene.domain,
                              min_core=problem.params.h, max_peak=opts.vortex_peak)
         except ValueError:
             continue
-        if fit.success and fit.relative_residual < opts.max_vortex_residual:
-            out.append(fit.vortex)  # a vortex that explains some of the needed force
+        if previous is not None:
+            previous[(o, a, b)] = fit.vortex
+        if not (np.isfinite(fit.relative_residual) and fit.relative_residual < opts.max_vortex_residual):
+            continue  # explains (almost) nothing of the needed force
+        if fit.success:
+            out.append(fit.vortex)
+        elif b - a + 1 >= min_frames:
+            cut_short.append((fit.relative_residual, fit.vortex))
+    if not out and cut_short:
+        # no fit converged: the best of those whose iterations ran out along a stretch of at least
+        # a second (docs/design.md: kept alone, since many such fits crowd the wind out)
+        out.append(min(cut_short, key=lambda rv: rv[0])[1])
+    return out
+
+
+def select_vortices(vortices: list[SpacetimeVortex], needed: np.ndarray, X: np.ndarray, dt: float
+                    ) -> list[SpacetimeVortex]:
+    """The fitted vortices that, together, fit the needed forces (frames, n, 3) at the particles
+    X (frames, n, 3) better than without them: each is fitted to one object's stretch but acts on
+    every object, whose needed force its field then adds to or takes from.  Greedy: in the order
+    of their own gains, each is kept if it lowers Σ|needed − kept fields|² over frames ≥ 1; the
+    first, the best, is kept whatever its gain (§5 gives the vortices priority: the wind takes
+    what it leaves, and the exact E judges the field)."""
+    if not vortices:
+        return []
+    R = needed[1:].copy()
+
+    def field(v):
+        return np.stack(external_field([v], X, dt)[1:])
+
+    def gain(f):
+        return 2.0 * float(np.sum(R * f)) - float(np.sum(f * f))
+
+    order = sorted(range(len(vortices)), key=lambda i: -gain(field(vortices[i])))
+    out = []
+    for i in order:
+        f = field(vortices[i])
+        if gain(f) > 0 or not out:
+            R -= f
+            out.append(vortices[i])
     return out
 
 
@@ -529,10 +582,60 @@ def time_smoother(kind: np.ndarray, frames: int, shape: tuple, lam: float, cs: C
     return apply
 
 
+#: the share of ``field_p99`` kept free when a fitted field is capped (the objects' later moves)
+FIELD_MARGIN = 0.02
+
+#: the shares of a refused object candidate's step tried, in turn, by the style guard
+STYLE_CUTS = (0.5, 0.25, 0.125)
+
+
+class StyleGuard:
+    """Holds the optimisation within the style (docs/design.md, "The style guard"): ``score``
+    maps the objects' centres (frames, objects, 3) to the plausibility goals' score (at most 1
+    where they all hold: :class:`featherfall.motion.plausibility.StyleScore`); an iterate is
+    allowed when it scores at most ``limit`` = max(the given limit, the plan's score, the start's
+    score), so a plan within the limit stays within it and one that is not gets no further from
+    the style."""
+
+    def __init__(self, score: Callable[[np.ndarray], float], problem: OptimisationProblem, X: np.ndarray,
+                 limit: float = 1.0):
+        self.score, self.problem = score, problem
+        self.plan = float(score(problem.centres(problem.X0)))
+        self.start = float(score(problem.centres(X)))
+        self.limit = max(limit, self.plan, self.start)
+        self.cut = self.refused = self.refused_steps = 0
+
+    def deficit(self, X: np.ndarray, window: tuple[int, np.ndarray] | None = None) -> float:
+        """Score of the iterate X, or of X with frames a.. replaced by ``window`` = (a, Xw)."""
+        c = self.problem.centres(X)
+        if window is not None:
+            a, Xw = window
+            c[a:a + len(Xw)] = self.problem.centres(Xw)
+        return float(self.score(c))
+
+    def allows(self, X: np.ndarray, window: tuple[int, np.ndarray] | None = None) -> bool:
+        return self.deficit(X, window) <= self.limit
+
+    def report(self, X: np.ndarray) -> dict:
+        return {"limit": self.limit, "plan": self.plan, "start": self.start, "final": self.deficit(X),
+                "cut_candidates": self.cut, "refused_candidates": self.refused,
+                "refused_window_steps": self.refused_steps}
+
+
 def _window_stage(obj: Objective, cs: ConstraintSet, X, V, a: int, b: int, opts: OptimiseOptions, steps: int,
-                  totals: _Totals, record: Callable, stop: Callable[[], bool], counters: dict) -> None:
+                  totals: _Totals, record: Callable, stop: Callable[[], bool], counters: dict,
+                  guard: StyleGuard | None = None) -> None:
     """Up to ``steps`` monotone projected steps on the states of frames a..b (X, V updated in
-    place on every accepted step); the projected forward sweep is tried first."""
+    place on every accepted step); the projected forward sweep is tried first.  With a ``guard``
+    a step is accepted only if the guard allows it too (else it is backtracked like one that
+    does not lower E)."""
+
+    def styled(Xn) -> bool:
+        if guard is None or guard.allows(X, (a, Xn)):
+            return True
+        guard.refused_steps += 1
+        return False
+
     wc = obj.window(X, V, a, b)
     Xw, Vw = X[a:b + 1].copy(), V[a:b + 1].copy()
     e, gX, gV, parts = wc.evaluate(Xw, Vw)
@@ -551,7 +654,7 @@ def _window_stage(obj: Objective, cs: ConstraintSet, X, V, a: int, b: int, opts:
         cand = wc.rollout(Xw, Vw, cs)
         if cand is not None:
             en, gXn, gVn, pn = wc.evaluate(*cand)
-            if np.isfinite(en) and en < e:
+            if np.isfinite(en) and en < e and styled(cand[0]):
                 accept(cand[0], cand[1], en, pn)
                 gX, gV = gXn, gVn
                 counters["rollouts"] += 1
@@ -580,7 +683,7 @@ def _window_stage(obj: Objective, cs: ConstraintSet, X, V, a: int, b: int, opts:
             Xn, Vn = cs.project(Xw + step * d[:size].reshape(Xw.shape), Vw + step * d[size:].reshape(Vw.shape),
                                 first=a)
             en, gXn, gVn, pn = wc.evaluate(Xn, Vn)
-            if np.isfinite(en) and en < e:
+            if np.isfinite(en) and en < e and styled(Xn):
                 accepted = True
                 break
             step *= 0.5
@@ -648,12 +751,15 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
              progress: Callable[[dict], None] | None = None, stop: Callable[[], bool] = lambda: False,
              start: tuple[np.ndarray, np.ndarray] | None = None, start_outer: int = 0,
              on_iterate: Callable[[np.ndarray, np.ndarray, int], None] | None = None,
-             on_pass_end: Callable[[np.ndarray, np.ndarray, int], None] | None = None) -> OptimiseResult:
+             on_pass_end: Callable[[np.ndarray, np.ndarray, int], None] | None = None,
+             style: Callable[[np.ndarray], float] | None = None) -> OptimiseResult:
     """Run the alternating optimisation (§5) from the plan (or ``start``, resuming at outer pass
     ``start_outer``).  ``on_iterate(X, V, outer)`` sees every accepted iterate (checkpoints);
     ``on_pass_end(X, V, next_outer)`` the iterate at the end of each pass that another follows;
     Ctrl-C (in the main thread) ends the run at the next check between steps and returns the last
-    accepted iterate with ``interrupted`` set; a second Ctrl-C stops at once.
+    accepted iterate with ``interrupted`` set; a second Ctrl-C stops at once.  ``style`` (the
+    objects' centres (frames, objects, 3) → a score, at most 1 within the style) turns on the
+    style guard (:class:`StyleGuard`, ``opts.style_guard``).
 
     Each outer pass (module docstring): the force stage with the first object candidate, the
     remaining object candidates, then (if ``iterations`` > 0) the windows of frames in time
@@ -668,10 +774,12 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     hard = problem.constraints
     X, V = hard.project(X, V)
     F = len(X)
+    guard = StyleGuard(style, problem, X, opts.style_guard_limit) if style is not None and opts.style_guard else None
     influence = PathInfluence(problem.planned, opts.path_radius, opts.path_growth, opts.path_drop)
     pinned = {(b.object, b.frame) for b in hard.balls if b.kind == "position"}
     cost, terms, cerr = [], [], []
     vortices: list[SpacetimeVortex] = []
+    last_fits: dict = {}  # the vortex stage's fits by stretch: the next pass's warm starts
     state = {"n": 0, "outer": start_outer}
     counters = {"rollouts": 0, "rejected": 0, "fields": 0, "objects": 0}
     notes: list[str] = []
@@ -736,7 +844,22 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         cand = object_step(problem, X, V, base, o.external, o.w, opts.c32, opts.w, hard, cs,
                            trust_x=tx, trust_v=tx * ratio_v, iterations=opts.object_iterations,
                            spatial=spatial, c31=opts.c31, external_base=external_base)
-        modelled = cand.model_before - cand.model_after
+        share = 1.0
+        if guard is not None and not guard.allows(cand.X):
+            # the style guard: the largest of STYLE_CUTS' shares of the step it allows (the
+            # constraints are convex, so the shortened step still meets them; projected anyway)
+            for share in STYLE_CUTS:
+                Xs, Vs = cs.project(X + share * (cand.X - X), V + share * (cand.V - V))
+                if guard.allows(Xs):
+                    cand = replace(cand, X=Xs, V=Vs, max_move=share * cand.max_move)
+                    guard.cut += 1
+                    break
+            else:
+                guard.refused += 1
+                trust["x"] = max(tx / 2, opts.object_trust / 16)
+                return None
+        # the model's gain along a share s of its step, were it quadratic with its minimum at the step
+        modelled = (cand.model_before - cand.model_after) * share * (2.0 - share)
         if external_base is SAME_FIELD and modelled < opts.object_min_gain * totals.value:
             return None  # the model sees less than the least worthwhile gain: save the exact evaluation
         e, parts, keep, pv = full(o, cand.X, cand.V)
@@ -815,7 +938,10 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                 held = problem.held_particles(j)
                 if held is not None:
                     needed[j, held] = 0.0
-            fitted = fit_vortices(problem, X, V, opts, vortices, forces=needed)
+            fitted = fit_vortices(problem, X, V, opts, last_fits, forces=needed)
+            if opts.select_vortices:
+                rows = np.concatenate(problem.members) if problem.members else np.zeros(0, np.int64)
+                fitted = select_vortices(fitted, needed[:, rows], X[:, rows], dt)
             candidates = []  # (vortices, wind): the vortices with the wind fitted to the rest
             if opts.wind:   # of the needed force, and the wind alone fitted to all of it
                 vf = external_field(fitted, X, dt)
@@ -850,7 +976,9 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             del needed
             if opts.field_p99 is not None and candidates:
                 vs, wd = candidates[0]
-                scaled = cap_field(problem, X, vs, wd, opts.field_p99)
+                # FIELD_MARGIN below the bound: the objects move after the field is fitted, and the
+                # report measures it where they end (a 0.06 % rise on the gallery's maze)
+                scaled = cap_field(problem, X, vs, wd, opts.field_p99 * (1.0 - FIELD_MARGIN))
                 if scaled is not None:
                     candidates = [scaled]
                     chosen = None  # scaled: its field is computed again
@@ -892,7 +1020,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             for a, b in windows if opts.iterations > 0 else ():  # window sweeps are off by default
                 if stop():
                     break
-                _window_stage(obj, cs, X, V, a, b, opts, opts.iterations, totals, record, stop, counters)
+                _window_stage(obj, cs, X, V, a, b, opts, opts.iterations, totals, record, stop, counters, guard)
                 base, obj.predicted_v = {}, None
             if stop():
                 interrupted = True
@@ -918,4 +1046,5 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     return OptimiseResult(X, V, cost, terms, cerr, vortices, time.perf_counter() - t0, state["n"], interrupted,
                           state["outer"], notes, rejected_steps=counters["rejected"], accepted_rollouts=counters["rollouts"],
                           pass_starts=pass_starts, wind=wind, accepted_fields=counters["fields"],
-                          accepted_object_steps=counters["objects"], converged=converged)
+                          accepted_object_steps=counters["objects"], converged=converged,
+                          style_guard=guard.report(X) if guard is not None else None)
