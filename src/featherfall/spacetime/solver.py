@@ -4,9 +4,10 @@ positions and velocities, subject to the hard constraints, alternating with vort
 Outer passes (§5: "we alternate these two stages a few times"):
 1. force stage — estimate the forces the current motion needs beyond SPH and gravity (from the
    predictions E was last evaluated with), fit the parametric spacetime vortex to them on every
-   object stretch annotated ``vortex`` (at least ``min_vortex_frames`` frames) and the wind
-   lattice to the rest, and keep that field if it lowers E — tried together with the first
-   object candidate, so one exact evaluation judges both;
+   object stretch annotated ``vortex`` (at least ``min_vortex_frames`` frames), keep those that
+   fit the objects' needs together (``select_vortices``), fit the wind lattice to the rest, and
+   keep that field if it lowers E — tried together with the first object candidate, so one
+   exact evaluation judges both;
 2. object stage — up to ``object_rounds`` Gauss–Newton candidates on the objects' paths with
    the air held fixed (``objectstep``, a trust region that follows the candidates), each kept
    only if E falls;
@@ -14,7 +15,8 @@ Outer passes (§5: "we alternate these two stages a few times"):
 The passes end once one without the planned path's balls lowers E by less than ``tol``
 (converged), or after ``outer`` passes.
 Throughout, the planned path's influence acts as position balls of growing radius (dropped once
-large, §5), and the hard constraints are projected last so they always hold.
+large, §5), the hard constraints are projected last so they always hold, and with a style score
+the style guard (:class:`StyleGuard`) accepts no iterate whose paths leave the style.
 
 Two methods, both monotone (an iterate is accepted only if E decreases, so E never increases):
 ``pgd`` — projected gradient with Barzilai–Borwein steps and backtracking;
@@ -108,7 +110,7 @@ class OptimiseOptions:
     vortex_peak: float | None = 2.5
     wind_bound: float | None = 1.2
     vortices_first: bool = True  # §5: vortices where the plan has vortex stretches, the wind for the rest only
-    select_vortices: bool = True  # keep the fitted vortices that lower the misfit at every particle (select_vortices)
+    select_vortices: bool = True  # keep the fitted vortices that lower the misfit at the objects (select_vortices)
     # the whole field's 99th percentile at the object particles at most this (m/s²): overlapping
     # vortices, each within vortex_peak, and the wind can add up; the field is scaled down to it
     field_p99: float | None = 2.5
