@@ -20,6 +20,7 @@ import numpy as np
 from ..database.store import MotionDatabase, shipped_database
 from ..motion.file import PlanFileError, read_plan, save_plan_file, velocities_of
 from ..motion.measures import object_workspace
+from ..motion.plausibility import ground_of
 from ..motion.report import update_report
 from ..scene import Scene
 from ..workers import SchedulerError, auto_workers, connect_scheduler, spawn_pool
@@ -276,7 +277,7 @@ def plan_object(scene: Scene, index: int, lib: SegmentLibrary, *, time_limit: fl
     anchors, fixed, vel_constraints = _anchors(scene, obj.name)
     landings = {c.frame for c in scene.constraints_for(obj.name) if c.kind == "position" and c.landing}
     frames = scene.frames
-    ground = float(np.asarray(scene.domain[0], float)[1])
+    ground = ground_of(scene)
     pos = np.zeros((frames, 3))
     ann = np.zeros(frames, np.int8)
     f_start = obj.start_frame
@@ -402,7 +403,7 @@ def plan_scene(scene: Scene, db_path: str | Path | None = None, *, workers: int 
     db = MotionDatabase.load(path)
     if db.style != scene.style:
         raise PlanningError(f"database {path} holds style {db.style!r} but the scene asks for {scene.style!r}")
-    from ..motion.plausibility import database_reference, ground_of, measure, prescribed_frames
+    from ..motion.plausibility import database_reference, measure, prescribed_frames
 
     # the style reference that every object's planning (SegmentLibrary.style_reference) and the
     # report read: made here once, so worker processes load it from the disk cache

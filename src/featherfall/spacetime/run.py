@@ -26,7 +26,7 @@ from ..motion.measures import constraint_tolerance, measure_constraints
 from ..motion.report import update_report
 from ..scene import Scene
 from .problem import OptimisationProblem
-from .solver import OptimiseOptions, OptimiseResult, _vortex_stretches, optimise
+from .solver import OptimiseOptions, OptimiseResult, optimise, vortex_stretches
 
 CHECKPOINT = "optimize.checkpoint.npz"
 
@@ -211,7 +211,7 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
     }
     section["field"] = field_statistics(problem, res.X, res.vortices, res.wind)
     # what the vortices answer to: the plan's vortex stretches of at least a second
-    section["field"]["plan_vortex_stretches_1s"] = len(_vortex_stretches(problem.annotations, int(round(scene.fps))))
+    section["field"]["plan_vortex_stretches_1s"] = len(vortex_stretches(problem.annotations, int(round(scene.fps))))
     update_report(out, {"optimization": section})
     from ..motion.plausibility import record_plausibility, reference_database
 

@@ -367,7 +367,7 @@ class WindowCost:
         return Xr, Vr
 
 
-def _vortex_stretches(annotations: np.ndarray, min_len: int) -> list[tuple[int, int, int]]:
+def vortex_stretches(annotations: np.ndarray, min_len: int) -> list[tuple[int, int, int]]:
     """(object, first, last) of runs of vortex-annotated frames."""
     out = []
     for o in range(annotations.shape[1]):
@@ -386,7 +386,7 @@ def fit_vortices(problem: OptimisationProblem, X: np.ndarray, V: np.ndarray, opt
     none did, the best of the fits along stretches of at least a second whose iterations ran out
     (docs/design.md).  ``previous``: the last pass's fits by stretch (object, first, last frame),
     each fit's warm start, updated in place with this pass's."""
-    stretches = _vortex_stretches(problem.annotations, opts.min_vortex_frames)
+    stretches = vortex_stretches(problem.annotations, opts.min_vortex_frames)
     if not stretches:
         return []
     F = forces if forces is not None else estimate_forces(X, V, problem.m, problem.kind, problem.params)
@@ -432,17 +432,15 @@ def select_vortices(vortices: list[SpacetimeVortex], needed: np.ndarray, X: np.n
     if not vortices:
         return []
     R = needed[1:].copy()
-
-    def field(v):
-        return np.stack(external_field([v], X, dt)[1:])
+    fields = [np.stack(external_field([v], X, dt)[1:]) for v in vortices]
 
     def gain(f):
         return 2.0 * float(np.sum(R * f)) - float(np.sum(f * f))
 
-    order = sorted(range(len(vortices)), key=lambda i: -gain(field(vortices[i])))
+    order = sorted(range(len(vortices)), key=lambda i: -gain(fields[i]))
     out = []
     for i in order:
-        f = field(vortices[i])
+        f = fields[i]
         if gain(f) > 0 or not out:
             R -= f
             out.append(vortices[i])
