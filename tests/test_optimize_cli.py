@@ -50,6 +50,22 @@ def test_optimize_writes_the_plan_layout_and_the_report(planned, tmp_path):
     judged = json.loads((out / "report.json").read_text())["plausibility"]["optimized.npz"]
     assert judged["passed"] or g["limit"] > 1.0
     assert isinstance(sec["field"]["plan_vortex_stretches_1s"], int)
+    assert sec["air"] == [] and sec["accepted_air_steps"] == 0  # the air stage is off by default
+
+
+def test_the_air_stage_is_tried_and_reported(planned, tmp_path):
+    scene, d = planned
+    out = tmp_path / "o"
+    r = run_cli("optimize", scene, "--plan", d / "plan.npz", "--out", out, "--gas-spacing", "1.0",
+                "--particles-per-object", "3", "--outer", "2", "--air-stage")
+    assert r.returncode == 0, r.stderr
+    sec = json.loads((out / "report.json").read_text())["optimization"]
+    assert [a["pass"] for a in sec["air"]] == [2]
+    a = sec["air"][0]
+    assert sec["accepted_air_steps"] == int(a["kept"]) and a["samples"] > 0
+    assert a["kept"] == (a["E_after"] is not None and a["E_after"] < a["E_before"])
+    assert f"air stage, pass 2: {'kept' if a['kept'] else 'not kept'}" in r.stdout
+    assert all(c["satisfied"] for c in sec["constraints"])
 
 
 def test_a_plan_of_another_scene_is_refused(planned, tmp_path):

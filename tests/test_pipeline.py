@@ -69,6 +69,23 @@ def test_a_rerun_skips_finished_stages_and_from_reruns_the_rest(done):
     assert [s for s, r in res.items() if r["status"] == "done"] == ["rotate", "export"]
 
 
+def test_the_air_stage_option_is_recorded_only_when_on():
+    """Runs recorded before the option existed (no key) stay up to date; turning it on reruns optimize."""
+    off = FAST.for_stage("optimize")
+    assert "air_stage" not in off
+    on = RunOptions(**{**FAST.__dict__, "air_stage": True}).for_stage("optimize")
+    assert on == {**off, "air_stage": True}
+
+
+def test_the_run_passes_the_air_stage_to_the_optimisation(done, tmp_path):
+    scene, out, _ = done
+    opts = RunOptions(**{**FAST.__dict__, "outer": 2, "air_stage": True})
+    res = run_pipeline(scene, tmp_path / "air", opts, until="optimize")
+    assert res["optimize"]["status"] == "done"
+    sec = json.loads((tmp_path / "air" / "report.json").read_text())["optimization"]
+    assert [a["pass"] for a in sec["air"]] == [2]
+
+
 def test_a_changed_rotation_key_reruns_from_rotate(done, tmp_path):
     import shutil
 

@@ -314,6 +314,9 @@ def optimize_cmd(
     particles_per_object: int = typer.Option(5, help="Particles in each object's rigid cluster."),
     object_rounds: int = typer.Option(_OPT_DEFAULTS.object_rounds,
                                       help="Gauss-Newton candidates on the objects' paths per alternation (0: off)."),
+    air_stage: bool = typer.Option(False, "--air-stage",
+                                   help="From the second pass on, try setting the gas moving to carry the objects "
+                                        "(kept only if E falls; pays where nearby objects move like one air)."),
 ) -> None:
     """Make the planned motion physically coherent: SPH gas and object particles, hard constraints,
     alternating vortex fitting (§5).  Ctrl-C writes the best iterate; a rerun resumes."""
@@ -327,7 +330,7 @@ def optimize_cmd(
         if object_rounds < 0:
             raise ValueError(f"--object-rounds must be >= 0, got {object_rounds}")
         opts = OptimiseOptions(method=method, outer=outer, iterations=iterations, window=window or None,
-                               object_rounds=object_rounds, tol=tol)
+                               object_rounds=object_rounds, tol=tol, air_stage=air_stage)
     except (SceneError, ValueError) as exc:
         _fail(str(exc))
     if out.exists() and not out.is_dir():
@@ -369,6 +372,10 @@ def optimize_cmd(
         typer.echo(f"style guard: kept the paths' style score at {g['final']:.3g} (limit {g['limit']:.3g}; the "
                    f"plan's {g['plan']:.3g}): {g['cut_candidates']} object steps shortened, {g['refused_candidates']} "
                    f"refused, {g['refused_window_steps']} window steps refused")
+    for a in sec.get("air") or []:
+        typer.echo(f"air stage, pass {a['pass']}: {'kept' if a['kept'] else 'not kept'} (gas at "
+                   f"{a['gas_speed_rms_m_s']:.2f} m/s rms; E {a['E_before']:.6g} -> "
+                   f"{'-' if a['E_after'] is None else format(a['E_after'], '.6g')})")
     state = "interrupted (best iterate written; rerun to resume)" if sec["interrupted"] else "done"
     typer.echo(f"wrote {out / 'optimized.npz'}: {state}; E {sec['cost'][0]:.6g} -> {sec['cost'][-1]:.6g} in "
                f"{sec['iterations']} iterations, max constraint error {sec['max_constraint_error']:.2e}, "
@@ -613,6 +620,9 @@ def run_cmd(
     particles_per_object: int = typer.Option(5, help="Optimisation: particles per object."),
     object_rounds: int = typer.Option(_OPT_DEFAULTS.object_rounds,
                                       help="Optimisation: Gauss-Newton candidates on the objects' paths per pass."),
+    air_stage: bool = typer.Option(False, "--air-stage",
+                                   help="Optimisation: from the second pass on, try setting the gas moving to carry "
+                                        "the objects (kept only if E falls)."),
     mode: str = typer.Option("flight", help="Rotation: flight | paper | quasi-steady, for objects without a rotation key."),
     width: int = typer.Option(1280, help="Preview width, pixels."),
     height: int = typer.Option(720, help="Preview height, pixels."),
@@ -633,7 +643,8 @@ def run_cmd(
     _check_scheduler(scheduler)
     opts = RunOptions(db=str(db) if db else None, workers=workers, scheduler=scheduler, outer=outer, iterations=iterations,
                       window=window, gas_spacing=gas_spacing, particles_per_object=particles_per_object,
-                      object_rounds=object_rounds, tol=tol, rotation_mode=mode, width=width, height=height)
+                      object_rounds=object_rounds, tol=tol, air_stage=air_stage, rotation_mode=mode, width=width,
+                      height=height)
     try:
         with _RichProgress() as prog:
             def start(name, i, n):

@@ -56,6 +56,7 @@ class RunOptions:
     particles_per_object: int = 5
     object_rounds: int = 1
     tol: float = 0.01
+    air_stage: bool = False  # OptimiseOptions.air_stage
     rotation_mode: str = "flight"
     width: int = 1280
     height: int = 720
@@ -65,7 +66,11 @@ class RunOptions:
                                                           "particles_per_object", "object_rounds", "tol"),
                 "rotate": ("rotation_mode",), "export": (), "render": ("width", "height")}[stage]
         d = asdict(self)
-        return {k: d[k] for k in keys}
+        out = {k: d[k] for k in keys}
+        if stage == "optimize" and self.air_stage:
+            # recorded only when on, so the runs recorded before the option existed stay up to date
+            out["air_stage"] = True
+        return out
 
 
 @dataclass
@@ -150,7 +155,7 @@ def _stage_optimize(scene, out: Path, opts: RunOptions, ui: StageUI) -> str:
     from .spacetime.solver import OptimiseOptions
 
     o = OptimiseOptions(method=opts.method, outer=opts.outer, iterations=opts.iterations, window=opts.window or None,
-                        object_rounds=opts.object_rounds, tol=opts.tol)
+                        object_rounds=opts.object_rounds, tol=opts.tol, air_stage=opts.air_stage)
     try:
         sec = run_optimisation(scene, out / "plan.npz", out, o, gas_spacing=opts.gas_spacing,
                                particles_per_object=opts.particles_per_object, progress=ui.progress,

@@ -206,6 +206,8 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
         "accepted_rollouts": res.accepted_rollouts,
         "notes": res.notes,
         "style_guard": res.style_guard,
+        "accepted_air_steps": res.accepted_air_steps,
+        "air": res.air,
         "sph": {"c0": problem.params.c0, "h": problem.params.h, "substeps": problem.params.substeps,
                 "rho0": problem.params.rho0, "alpha": problem.params.alpha},
     }

@@ -42,6 +42,7 @@ import numpy as np
 
 from ..fields import ForceField, SpacetimeVortex
 from ..sph.neighbours import neighbour_pairs
+from .airstage import air_candidate
 from .constraints import ConstraintSet
 from .objectstep import SAME_FIELD, object_step, spatial_targets
 from .predictor import SPHPredictor
@@ -131,6 +132,16 @@ class OptimiseOptions:
     style_guard: bool = True
     style_guard_limit: float = 1.0
     style_guard_speed: float = 0.75
+    # the air stage (spacetime.airstage, docs/design.md): from the second pass on, the gas is set
+    # moving to carry the objects (the air each one's residual asks for, spread over air_sigma m and
+    # air_sigma_t s, made divergence-free, the gas steered toward it within air_tau s by at most
+    # air_steer_max m/s²) and kept only if E, with the field refitted to it, is lower.  Off by default:
+    # it pays only where nearby objects move like one air (docs/design.md, "What bounds the SPH residual")
+    air_stage: bool = False
+    air_sigma: float = 0.35
+    air_sigma_t: float = 0.3
+    air_tau: float = 0.15
+    air_steer_max: float = 2.5
 
     def __post_init__(self) -> None:
         if self.method not in ("pgd", "lbfgs"):
@@ -142,6 +153,9 @@ class OptimiseOptions:
             raise ValueError(f"tol must be in [0, 1), got {self.tol}")
         if self.window is not None and self.window < 1:
             raise ValueError(f"window must be None or >= 1 frame, got {self.window}")
+        for name in ("air_sigma", "air_sigma_t", "air_tau", "air_steer_max"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
     def weights(self, dt_frame: float) -> dict[str, float]:
         """The weights of E's terms, with c1 = 1/Δt² when not given."""
@@ -170,6 +184,8 @@ class OptimiseResult:
     accepted_object_steps: int = 0  # object-stage candidates that lowered E and were kept
     converged: bool = False  # a pass with the final constraints lowered E by less than ``tol``
     style_guard: dict | None = None  # the guard's limit, scores and cuts (None: no guard)
+    accepted_air_steps: int = 0  # air-stage candidates that, with their refitted field, lowered E
+    air: list[dict] = field(default_factory=list)  # each air-stage candidate's figures and whether it was kept
 
 
 class NeighbourOperators:
@@ -781,7 +797,8 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     vortices: list[SpacetimeVortex] = []
     last_fits: dict = {}  # the vortex stage's fits by stretch: the next pass's warm starts
     state = {"n": 0, "outer": start_outer}
-    counters = {"rollouts": 0, "rejected": 0, "fields": 0, "objects": 0}
+    counters = {"rollouts": 0, "rejected": 0, "fields": 0, "objects": 0, "air": 0}
+    air_log: list[dict] = []
     notes: list[str] = []
     interrupted = converged = False
     windows = _windows(F, opts.window)
@@ -908,6 +925,114 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             if before - totals.value < opts.object_min_gain * totals.value:
                 return  # the trust region or the path's balls hold the objects: the next would gain less
 
+    def fit_field(needed, fits):
+        """The force stage's field at the current X, V for the ``needed`` forces (vortices fitted along
+        the vortex stretches, warm-started from ``fits`` and recording into it, then the wind to the
+        rest; capped): (fitted vortices, [(vortices, wind)] — the chosen candidate or none —, the
+        chosen candidate's field at X if known)."""
+        fitted = fit_vortices(problem, X, V, opts, fits, forces=needed)
+        if opts.select_vortices:
+            rows = np.concatenate(problem.members) if problem.members else np.zeros(0, np.int64)
+            fitted = select_vortices(fitted, needed[:, rows], X[:, rows], dt)
+        candidates = []  # (vortices, wind): the vortices with the wind fitted to the rest
+        if opts.wind:   # of the needed force, and the wind alone fitted to all of it
+            vf = external_field(fitted, X, dt)
+            system = WindSystem(X, dt, problem.scene.domain, nodes=opts.wind_nodes or wind_lattice_nodes(problem),
+                                frames_per_node=opts.wind_frames_per_node, smoothness=opts.wind_smoothness)
+            bound = opts.wind_bound
+            if vf is not None and opts.vortices_first:
+                # §5 gives the vortices priority: they stay, and the wind takes only what they leave
+                rest = needed - np.stack(vf)
+                del vf
+                candidates.append((fitted, system.fit(rest, initial=wind, bound=bound)))
+            else:
+                if vf is not None:  # screened with a coarse solve, refined below if it is chosen
+                    rest = needed - np.stack(vf)
+                    del vf
+                    candidates.append((fitted, system.fit(rest, initial=wind, rtol=SCREEN_RTOL, bound=bound)))
+                candidates.append(([], system.fit(needed, initial=wind, bound=bound)))
+        elif fitted:
+            candidates.append((fitted, None))
+        # the candidate that fits the needed forces best (the least first-order E_v left) is the
+        # one evaluated; it replaces the field only if it lowers the exact E
+        chosen = None  # the chosen candidate's field at X, kept for its objective
+        if len(candidates) > 1:
+            fields = [external_field(vs, X, dt, wd) for vs, wd in candidates]
+            best = int(np.argmin([_misfit(needed, f) for f in fields]))
+            chosen = fields[best]
+            del fields
+            if best == 0:
+                candidates[0] = (fitted, system.fit(rest, initial=candidates[0][1], bound=opts.wind_bound))
+                chosen = None  # refined: its field is computed again
+            candidates = [candidates[best]]
+        if opts.field_p99 is not None and candidates:
+            vs, wd = candidates[0]
+            # FIELD_MARGIN below the bound: the objects move after the field is fitted, and the
+            # report measures it where they end (a 0.06 % rise on the gallery's maze)
+            scaled = cap_field(problem, X, vs, wd, opts.field_p99 * (1.0 - FIELD_MARGIN))
+            if scaled is not None:
+                candidates = [scaled]
+                chosen = None  # scaled: its field is computed again
+        return fitted, candidates, chosen
+
+    def needed_at(o):
+        """The forces the motion needs beyond SPH and gravity (Eq. 9), from the predictions E was
+        last evaluated with under objective o; zero where the ground or the hand holds an object."""
+        if o.predicted_v is not None:
+            needed = needed_forces(V, o.predicted_v, o.external, dt)
+        else:
+            needed = estimate_forces(X, V, problem.m, problem.kind, problem.params)
+        for j in range(1, F):  # the ground, not the air, holds a resting object
+            held = problem.held_particles(j)
+            if held is not None:
+                needed[j, held] = 0.0
+        return needed
+
+    def air_trial(k):
+        """The air stage (spacetime.airstage): the gas set moving to carry the objects, kept with
+        the field refitted to it only if E is then lower than at the current iterate."""
+        nonlocal obj, totals, vortices, wind, base
+        if obj.predicted_v is None:
+            e0, p0, base, obj.predicted_v = full(obj, X, V)
+            if not np.isfinite(e0):
+                return
+            totals = _Totals(obj, p0)
+        Xa, Va, info = air_candidate(problem, X, V, obj.predicted_v, obj.external, sigma=opts.air_sigma,
+                                     sigma_t=opts.air_sigma_t, tau=opts.air_tau, steer_max=opts.air_steer_max)
+        if not info["samples"]:
+            return
+        before = totals.value
+        Xs, Vs = X.copy(), V.copy()
+        X[:], V[:] = Xa, Va
+        del Xa, Va
+        obj.predictor.clear()
+        kept, e_new = False, None
+        o_a, t_a = fresh(vortices, wind)  # the candidate's predictions under the current field
+        if t_a is not None and not stop():
+            fits = dict(last_fits)
+            _, cands, chosen = fit_field(needed_at(o_a), fits)
+            o_a.predictor.clear()
+            del o_a
+            if cands:
+                vs, wd = cands[0]
+                o_n, t_n = fresh(vs, wd, chosen)
+                e_new = t_n.value if t_n is not None else None
+                if t_n is not None and t_n.value < before:
+                    obj, totals, vortices, wind = o_n, t_n, vs, wd
+                    base = obj.kept
+                    last_fits.clear()
+                    last_fits.update(fits)
+                    counters["air"] += 1
+                    counters["fields"] += 1
+                    record(totals.value, totals.parts, X, V)
+                    kept = True
+                else:
+                    o_n.predictor.clear()
+        if not kept:
+            X[:], V[:] = Xs, Vs
+            notes.append(f"pass {k + 1}: the air stage's candidate did not lower E; the gas kept its motion")
+        air_log.append({"pass": k + 1, **info, "E_before": before, "E_after": e_new, "kept": kept})
+
     ctrl_c = _deferred_ctrl_c()  # a Ctrl-C stops at the next check, with X, V consistent
     pressed, user_stop = ctrl_c.__enter__(), stop
 
@@ -930,58 +1055,9 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             # the vortex stretches, then the wind field to the rest of the needed force; they
             # replace the previous field only if they lower E at the current motion, and count
             # as an iteration when they do
-            if obj.predicted_v is not None:  # the needed forces from the predictions E was just evaluated with
-                needed = needed_forces(V, obj.predicted_v, obj.external, dt)
-            else:
-                needed = estimate_forces(X, V, problem.m, problem.kind, problem.params)
-            for j in range(1, F):  # the ground, not the air, holds a resting object
-                held = problem.held_particles(j)
-                if held is not None:
-                    needed[j, held] = 0.0
-            fitted = fit_vortices(problem, X, V, opts, last_fits, forces=needed)
-            if opts.select_vortices:
-                rows = np.concatenate(problem.members) if problem.members else np.zeros(0, np.int64)
-                fitted = select_vortices(fitted, needed[:, rows], X[:, rows], dt)
-            candidates = []  # (vortices, wind): the vortices with the wind fitted to the rest
-            if opts.wind:   # of the needed force, and the wind alone fitted to all of it
-                vf = external_field(fitted, X, dt)
-                system = WindSystem(X, dt, problem.scene.domain, nodes=opts.wind_nodes or wind_lattice_nodes(problem),
-                                    frames_per_node=opts.wind_frames_per_node, smoothness=opts.wind_smoothness)
-                bound = opts.wind_bound
-                if vf is not None and opts.vortices_first:
-                    # §5 gives the vortices priority: they stay, and the wind takes only what they leave
-                    rest = needed - np.stack(vf)
-                    del vf
-                    candidates.append((fitted, system.fit(rest, initial=wind, bound=bound)))
-                else:
-                    if vf is not None:  # screened with a coarse solve, refined below if it is chosen
-                        rest = needed - np.stack(vf)
-                        del vf
-                        candidates.append((fitted, system.fit(rest, initial=wind, rtol=SCREEN_RTOL, bound=bound)))
-                    candidates.append(([], system.fit(needed, initial=wind, bound=bound)))
-            elif fitted:
-                candidates.append((fitted, None))
-            # the candidate that fits the needed forces best (the least first-order E_v left) is the
-            # one evaluated; it replaces the field only if it lowers the exact E
-            chosen = None  # the chosen candidate's field at X, kept for its objective
-            if len(candidates) > 1:
-                fields = [external_field(vs, X, dt, wd) for vs, wd in candidates]
-                best = int(np.argmin([_misfit(needed, f) for f in fields]))
-                chosen = fields[best]
-                del fields
-                if best == 0:
-                    candidates[0] = (fitted, system.fit(rest, initial=candidates[0][1], bound=opts.wind_bound))
-                    chosen = None  # refined: its field is computed again
-                candidates = [candidates[best]]
-            del needed
-            if opts.field_p99 is not None and candidates:
-                vs, wd = candidates[0]
-                # FIELD_MARGIN below the bound: the objects move after the field is fitted, and the
-                # report measures it where they end (a 0.06 % rise on the gallery's maze)
-                scaled = cap_field(problem, X, vs, wd, opts.field_p99 * (1.0 - FIELD_MARGIN))
-                if scaled is not None:
-                    candidates = [scaled]
-                    chosen = None  # scaled: its field is computed again
+            if opts.air_stage and k >= 1 and problem.n_gas and not stop():
+                air_trial(k)
+            fitted, candidates, chosen = fit_field(needed_at(obj), last_fits)
             balls = influence.balls(k, skip=pinned)
             cs = ConstraintSet(balls + hard.balls, hard.members, hard.weights)
             rounds = opts.object_rounds
@@ -1047,4 +1123,5 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                           state["outer"], notes, rejected_steps=counters["rejected"], accepted_rollouts=counters["rollouts"],
                           pass_starts=pass_starts, wind=wind, accepted_fields=counters["fields"],
                           accepted_object_steps=counters["objects"], converged=converged,
-                          style_guard=guard.report(X) if guard is not None else None)
+                          style_guard=guard.report(X) if guard is not None else None,
+                          accepted_air_steps=counters["air"], air=air_log)
