@@ -101,9 +101,7 @@ def run(scene_path: Path, plan: Path, air: bool, outer: int) -> dict:
     seconds = time.perf_counter() - t0
     w = opts.weights(prob.params.dt_frame)
     sph = [w["E_x"] * t["E_x"] + w["E_v"] * t["E_v"] for t in (res.terms[0], res.terms[-1])]
-    centres = prob.centres(res.X) if hasattr(prob, "centres") else \
-        np.stack([res.X[:, m].mean(axis=1) for m in prob.members], axis=1)
-    vel = np.stack([res.V[:, m].mean(axis=1) for m in prob.members], axis=1)
+    centres, vel = prob.centres(res.X), prob.centres(res.V)
     pairs = pair_velocity_differences(centres, vel)
     return {"air_stage": air, "seconds": seconds, "passes": len(res.pass_starts), "E": [res.cost[0], res.cost[-1]],
             "sph": sph, "drop": sph[0] / sph[1], "E_c": res.terms[-1]["E_c"], "style_score": float(score(centres)),

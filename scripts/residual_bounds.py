@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     from featherfall.motion.file import read_plan, resting_of
     from featherfall.motion.plausibility import reference_database
     from featherfall.scene import load_scene
-    from featherfall.spacetime.bounds import residual_floor
+    from featherfall.spacetime.bounds import floor_summary, residual_floor
     from featherfall.spacetime.problem import SOUND_MACH, held_frames, terminal_speed
     from featherfall.sph.model import SPHParams
 
@@ -62,8 +62,8 @@ def main(argv=None) -> int:
     db = MotionDatabase.load(db_path)
     rng = np.random.default_rng(0)
     total = sum(g.n for g in db.groups)
-    fl = None
     kd = SPHParams.drag_coefficient(terminal_speed(scene.objects[0]))
+    sums, count = 0.0, 0
     for g in db.groups:
         m = min(g.n, max(1, int(round(args.segments * g.n / total))))
         W = g.world(np.sort(rng.choice(g.n, size=m, replace=False)))
@@ -71,16 +71,8 @@ def main(argv=None) -> int:
         # each segment an object of its own; two frames left out at each end (central differences)
         P, Vv = np.swapaxes(W[:, 2:-2], 0, 1), np.swapaxes(Vw[:, 2:-2], 0, 1)
         f = residual_floor(P, Vv, db.fps, np.full(P.shape[1], kd), substeps=substeps)
-        if fl is None:
-            fl = {**f, "residual": np.array(f["residual"]), "transitions": f["transitions"]}
-        else:
-            fl["residual"] += f["residual"]
-            fl["transitions"] += f["transitions"]
-    res = fl["residual"]
-    out["database"] = {"path": str(db_path), "floor": {
-        "transitions": fl["transitions"], "bounds": fl["bounds"], "residual": res.tolist(),
-        "drop": [float(res[0] / r) if r > 0 else float("inf") for r in res],
-        "rms_m_s2": float(np.sqrt(res[0] / max(fl["transitions"], 1)) * db.fps)},
+        sums, count = sums + np.array(f["residual"]), count + f["transitions"]
+    out["database"] = {"path": str(db_path), "floor": floor_summary(sums, count, db.fps, f["bounds"]),
         "pairs": database_pair_differences(db)}
 
     bounds = out["database"]["floor"]["bounds"]

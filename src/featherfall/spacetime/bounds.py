@@ -70,10 +70,17 @@ def residual_floor(centres: np.ndarray, velocities: np.ndarray, fps: float, k, *
     act = np.ones((len(P) - 1, P.shape[1]), bool) if active is None else np.asarray(active, bool)
     sums = [float(still_air_residual(P, velocities, fps, k, substeps=substeps, bound=b, active=act).sum())
             for b in bounds]
-    count = int(act.sum())
-    return {"transitions": count, "bounds": [float(b) for b in bounds], "residual": sums,
+    return floor_summary(sums, int(act.sum()), fps, bounds)
+
+
+def floor_summary(sums, transitions: int, fps: float, bounds) -> dict:
+    """:func:`residual_floor`'s figures from the summed residuals per bound (``sums``, the first
+    without a field) over ``transitions`` counted transitions — also for sums pooled over several
+    calls."""
+    sums = [float(x) for x in sums]
+    return {"transitions": int(transitions), "bounds": [float(b) for b in bounds], "residual": sums,
             "drop": [sums[0] / s if s > 0 else float("inf") for s in sums],
-            "rms_m_s2": float(np.sqrt(sums[0] / max(count, 1)) * fps)}
+            "rms_m_s2": float(np.sqrt(sums[0] / max(transitions, 1)) * fps)}
 
 
-__all__ = ["GRAVITY", "drag_particle_step", "still_air_residual", "residual_floor"]
+__all__ = ["GRAVITY", "drag_particle_step", "floor_summary", "still_air_residual", "residual_floor"]

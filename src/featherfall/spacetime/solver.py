@@ -901,6 +901,17 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         # E_c's spatial part as each cluster sees it, from the velocities at the stage's start
         return spatial_targets(o.smooth.spatial, V, problem.members) if opts.c31 > 0 else None
 
+    def current() -> bool:
+        """E, its terms and the predictions at the current X, V under ``obj`` (after window steps,
+        which leave them stale); False if the SPH prediction is not finite there."""
+        nonlocal totals, base
+        e0, p0, kept, pv = full(obj, X, V)
+        if not np.isfinite(e0):
+            base = {}
+            return False
+        totals, base, obj.predicted_v = _Totals(obj, p0), kept, pv
+        return True
+
     def object_stage(cs, rounds):
         """Up to ``rounds`` Gauss–Newton candidates on the objects' paths (objectstep), each kept only
         if the exact E falls (X, V updated in place); a refused candidate ends the stage, since the
@@ -910,12 +921,8 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         for _ in range(rounds):
             if stop():
                 return
-            if not base:
-                e0, p0, base, pv = full(obj, X, V)
-                if not np.isfinite(e0):
-                    base = {}
-                    return
-                totals, obj.predicted_v = _Totals(obj, p0), pv
+            if not base and not current():
+                return
             before = totals.value
             got = candidate(obj, cs, spatial)
             if got is None:
@@ -992,11 +999,8 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         """The air stage (spacetime.airstage): the gas set moving to carry the objects, kept with
         the field refitted to it only if E is then lower than at the current iterate."""
         nonlocal obj, totals, vortices, wind, base
-        if obj.predicted_v is None:
-            e0, p0, base, obj.predicted_v = full(obj, X, V)
-            if not np.isfinite(e0):
-                return
-            totals = _Totals(obj, p0)
+        if obj.predicted_v is None and not current():
+            return
         Xa, Va, info = air_candidate(problem, X, V, obj.predicted_v, obj.external, sigma=opts.air_sigma,
                                      sigma_t=opts.air_sigma_t, tau=opts.air_tau, steer_max=opts.air_steer_max)
         if not info["samples"]:
