@@ -102,11 +102,11 @@ def test_leaves_that_one_updraft_can_carry_need_it_and_get_it(tmp_path):
 
 
 def test_the_solver_keeps_the_air_stage_where_it_lowers_e(tmp_path):
-    """Tried from the second pass on, kept only where E (the field refitted to it) falls; E never
+    """Tried in every pass, kept only where E (the field refitted to it) falls; E never
     rises; the SPH residual ends below the run without it, every constraint still exact."""
     prob = _updraft_problem(tmp_path)
     res = optimise(prob, OptimiseOptions(air_stage=True, outer=4))
-    assert [a["pass"] for a in res.air] == [2, 3, 4]
+    assert [a["pass"] for a in res.air] == [1, 2, 3, 4]
     assert res.accepted_air_steps == sum(a["kept"] for a in res.air) >= 1
     for a in res.air:
         assert a["kept"] == (a["E_after"] is not None and a["E_after"] < a["E_before"])
@@ -134,7 +134,7 @@ def test_a_candidate_that_raises_e_leaves_the_iterate_as_it_was(tmp_path, monkey
     monkeypatch.setattr(solver, "air_candidate", wild)
     res = optimise(prob, OptimiseOptions(air_stage=True, outer=2))
     plain = optimise(prob, OptimiseOptions(air_stage=False, outer=2))
-    assert res.accepted_air_steps == 0 and [a["kept"] for a in res.air] == [False]
+    assert res.accepted_air_steps == 0 and [a["kept"] for a in res.air] == [False, False]  # one a pass
     assert any("air stage" in n for n in res.notes)
     np.testing.assert_array_equal(res.X, plain.X)
     np.testing.assert_array_equal(res.V, plain.V)

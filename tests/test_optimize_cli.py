@@ -60,11 +60,13 @@ def test_the_air_stage_is_tried_and_reported(planned, tmp_path):
                 "--particles-per-object", "3", "--outer", "2", "--air-stage")
     assert r.returncode == 0, r.stderr
     sec = json.loads((out / "report.json").read_text())["optimization"]
-    assert [a["pass"] for a in sec["air"]] == [2]
-    a = sec["air"][0]
-    assert sec["accepted_air_steps"] == int(a["kept"]) and a["samples"] > 0
-    assert a["kept"] == (a["E_after"] is not None and a["E_after"] < a["E_before"])
-    assert f"air stage, pass 2: {'kept' if a['kept'] else 'not kept'}" in r.stdout
+    assert [a["pass"] for a in sec["air"]] == [1, 2]
+    assert sec["air_stage"] is True
+    assert sec["accepted_air_steps"] == sum(a["kept"] for a in sec["air"])
+    for a in sec["air"]:
+        assert a["samples"] > 0
+        assert a["kept"] == (a["E_after"] is not None and a["E_after"] < a["E_before"])
+        assert f"air stage, pass {a['pass']}: {'kept' if a['kept'] else 'not kept'}" in r.stdout
     assert all(c["satisfied"] for c in sec["constraints"])
 
 

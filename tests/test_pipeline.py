@@ -83,7 +83,7 @@ def test_the_run_passes_the_air_stage_to_the_optimisation(done, tmp_path):
     res = run_pipeline(scene, tmp_path / "air", opts, until="optimize")
     assert res["optimize"]["status"] == "done"
     sec = json.loads((tmp_path / "air" / "report.json").read_text())["optimization"]
-    assert [a["pass"] for a in sec["air"]] == [2]
+    assert [a["pass"] for a in sec["air"]] == [1, 2]
 
 
 def test_a_changed_rotation_key_reruns_from_rotate(done, tmp_path):

@@ -265,6 +265,13 @@ def plan(
             pictures.draw([("featherfall.motion.plausibility:write_picture", (out, sc, result.report["database"]))])
     r = result.report
     _warn_timing(scene, r)
+    for e in r.get("shared_air") or []:
+        if e["planned"]:
+            typer.echo(f"group {e['group']!r}: carried by one air, the database's simulation {e['simulation']} "
+                       f"(symmetry {e['symmetry']}, {e['shift_frames']} frames later), moved onto the landings by "
+                       f"{e['offset_rms_m']:.2f} m rms")
+        else:
+            typer.echo(f"warning: {scene}: group {e['group']!r}: {e['reason']}; planned object by object", err=True)
     typer.echo(f"wrote {npz} and {rep}: {r['objects']} objects, status {r['status']}, "
                f"{sum(c['satisfied'] for c in r['constraints'])}/{len(r['constraints'])} constraints met, "
                f"{r['timings']['total']:.1f} s")
@@ -314,9 +321,10 @@ def optimize_cmd(
     particles_per_object: int = typer.Option(5, help="Particles in each object's rigid cluster."),
     object_rounds: int = typer.Option(_OPT_DEFAULTS.object_rounds,
                                       help="Gauss-Newton candidates on the objects' paths per alternation (0: off)."),
-    air_stage: bool = typer.Option(False, "--air-stage",
-                                   help="From the second pass on, try setting the gas moving to carry the objects "
-                                        "(kept only if E falls; pays where nearby objects move like one air)."),
+    air_stage: Optional[bool] = typer.Option(None, "--air-stage/--no-air-stage",
+                                             help="In every pass, try setting the gas moving to carry the "
+                                                  "objects (kept only if E falls; pays where nearby objects move like "
+                                                  "one air). Default: on where a group has air = \"shared\"."),
 ) -> None:
     """Make the planned motion physically coherent: SPH gas and object particles, hard constraints,
     alternating vortex fitting (§5).  Ctrl-C writes the best iterate; a rerun resumes."""
@@ -620,9 +628,10 @@ def run_cmd(
     particles_per_object: int = typer.Option(5, help="Optimisation: particles per object."),
     object_rounds: int = typer.Option(_OPT_DEFAULTS.object_rounds,
                                       help="Optimisation: Gauss-Newton candidates on the objects' paths per pass."),
-    air_stage: bool = typer.Option(False, "--air-stage",
-                                   help="Optimisation: from the second pass on, try setting the gas moving to carry "
-                                        "the objects (kept only if E falls)."),
+    air_stage: Optional[bool] = typer.Option(None, "--air-stage/--no-air-stage",
+                                             help="Optimisation: in every pass, try setting the gas moving "
+                                                  "to carry the objects (kept only if E falls). Default: on where a "
+                                                  "group has air = \"shared\"."),
     mode: str = typer.Option("flight", help="Rotation: flight | paper | quasi-steady, for objects without a rotation key."),
     width: int = typer.Option(1280, help="Preview width, pixels."),
     height: int = typer.Option(720, help="Preview height, pixels."),

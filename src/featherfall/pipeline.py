@@ -56,7 +56,7 @@ class RunOptions:
     particles_per_object: int = 5
     object_rounds: int = 1
     tol: float = 0.01
-    air_stage: bool = False  # OptimiseOptions.air_stage
+    air_stage: bool | None = None  # OptimiseOptions.air_stage (None: as the scene's groups ask)
     rotation_mode: str = "flight"
     width: int = 1280
     height: int = 720
@@ -67,9 +67,10 @@ class RunOptions:
                 "rotate": ("rotation_mode",), "export": (), "render": ("width", "height")}[stage]
         d = asdict(self)
         out = {k: d[k] for k in keys}
-        if stage == "optimize" and self.air_stage:
-            # recorded only when on, so the runs recorded before the option existed stay up to date
-            out["air_stage"] = True
+        if stage == "optimize" and self.air_stage is not None:
+            # recorded only when given, so the runs recorded before the option existed stay up to date
+            # (the scene, whose groups decide it otherwise, is recorded on its own)
+            out["air_stage"] = bool(self.air_stage)
         return out
 
 

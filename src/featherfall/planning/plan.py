@@ -39,6 +39,9 @@ LANDING_STRETCH = (1.0, 1.3, 1.7, 2.2)
 #: seeds, and the most stylish one kept (``_styled_portion``)
 STYLE_TRIES = 5
 STYLE_ACCEPT = 1.0
+#: a group carried by one air keeps the least-corrected flow whose paths score at most this
+#: (planning.oneair): below STYLE_ACCEPT, since the optimisation moves the paths on from there
+SHARED_ACCEPT = 0.9
 
 
 class PlanningError(ValueError):
@@ -410,35 +413,60 @@ def plan_scene(scene: Scene, db_path: str | Path | None = None, *, workers: int 
     reference = database_reference(str(path))
     t_load = time.perf_counter()
     n = len(scene.objects)
-    jobs = [(scene, i, time_limit) for i in range(n)]
-    if workers == 0:
-        workers = auto_workers(n)
     lib = None
-    if client is not None:
+    # groups carried by one air (planning.oneair) first, together; every other object on its own
+    shared_plans: dict[int, ObjectPlan] = {}
+    shared_report = []
+    for g in scene.groups:
+        if g.air != "shared":
+            continue
+        from .oneair import SharedAirError, plan_shared_group
+
+        lib = lib or SegmentLibrary.from_database(db)
+        try:
+            got, entry = plan_shared_group(scene, g, db, lib, accept=SHARED_ACCEPT)
+        except SharedAirError as exc:
+            raise PlanningError(f"{scene.source}: {exc}") from None
+        shared_report.append(entry)
+        for p in got:
+            shared_plans[scene.object_names.index(p.name)] = p
+        if progress:
+            for k in range(len(shared_plans) - len(got), len(shared_plans)):
+                progress(k + 1, n)
+    own = [i for i in range(n) if i not in shared_plans]
+    jobs = [(scene, i, time_limit) for i in own]
+    if workers == 0:
+        workers = auto_workers(len(own))
+    done = len(shared_plans)
+    plans = []
+    if not own:
+        if client is not None:
+            client.close()
+    elif client is not None:
         try:
             futures = [client.submit(_dask_plan, str(Path(path).resolve()), scene, i, time_limit, pure=False)
-                       for i in range(n)]
-            plans = []
+                       for i in own]
             for fut in futures:  # in object order (the progress counts finished objects)
                 plans.append(fut.result())
                 if progress:
-                    progress(len(plans), n)
+                    progress(done + len(plans), n)
         finally:
             client.close()
-    elif workers <= 1 or n == 1:
-        lib = SegmentLibrary.from_database(db)
-        plans = []
-        for i in range(n):
+    elif workers <= 1 or len(own) == 1:
+        lib = lib or SegmentLibrary.from_database(db)
+        for i in own:
             plans.append(plan_object(scene, i, lib, time_limit=time_limit))
             if progress:
-                progress(i + 1, n)
+                progress(done + len(plans), n)
     else:
         with spawn_pool(workers, initializer=_worker_init, initargs=(str(path),)) as ex:
-            plans = []
-            for i, p in enumerate(ex.map(_worker_plan, jobs)):
+            for p in ex.map(_worker_plan, jobs):
                 plans.append(p)
                 if progress:
-                    progress(i + 1, n)
+                    progress(done + len(plans), n)
+    by_index = dict(zip(own, plans))
+    by_index.update(shared_plans)
+    plans = [by_index[i] for i in range(n)]
     t_plan = time.perf_counter()
     positions = np.stack([p.positions for p in plans], axis=1)
     velocities = velocities_of(positions, scene.fps)
@@ -455,6 +483,7 @@ def plan_scene(scene: Scene, db_path: str | Path | None = None, *, workers: int 
     entry, _ = measure(positions, float(scene.fps), ground_of(scene), names, reference,
                        models=[o.model for o in scene.objects], prescribed=prescribed_frames(scene, names))
     report["plausibility"] = {"plan.npz": {"file": "plan.npz", **entry, "database": str(path)}}
+    report["shared_air"] = shared_report
     report["timings"]["report"] = time.perf_counter() - t_plan
     report["timings"]["total"] = time.perf_counter() - t0
     report["database"] = str(path)

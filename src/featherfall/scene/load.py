@@ -270,9 +270,31 @@ class _Resolver:
                 constraints.append(Constraint(n, "velocity", k.frame, (k.frame, k.frame), v, k.velocity_radius,
                                               source=f"{k.source}.velocities.{n}"))
         self._check_agreement(constraints)
+        self._check_shared_air(groups, constraints)
         return Scene(name=name, fps=sc.fps, frames=sc.frames, domain=(_ro(lower), _ro(upper)), style=sc.style,
                      seed=sc.seed, objects=self.objects, obstacles=self.obstacles, constraints=constraints,
                      keyframes=keyframes, groups=groups, source=self.source, base_dir=self.base_dir)
+
+    def _check_shared_air(self, groups, constraints) -> None:
+        """A group carried by one air (``air = "shared"``, planning.oneair) is planned as tracers
+        released at their starts and brought onto their landings: each of its objects must have
+        exactly one more constraint, a landing keyframe after its release."""
+        for g in groups:
+            if g.air != "shared":
+                continue
+            for name in g.members:
+                obj = self.by_name[name]
+                cons = [c for c in constraints if c.object == name and not c.is_start]
+                lands = [c for c in cons if c.kind == "position" and c.landing]
+                if len(lands) != 1 or len(cons) != 1:
+                    other = next((c for c in cons if not (c.kind == "position" and c.landing)), None)
+                    what = (f"also {other.source or other.kind} at frame {other.frame}" if other is not None
+                            else ("no landing keyframe" if not lands else f"{len(lands)} landing keyframes"))
+                    self.fail(f"{g.source}.air", f"'shared' needs each object's start and one landing keyframe "
+                                                 f"(on = \"ground\") only; {name} has {what}")
+                if lands[0].frame <= obj.start_frame:
+                    self.fail(f"{g.source}.air", f"'shared': {name} lands at frame {lands[0].frame}, not after its "
+                                                 f"release at frame {obj.start_frame}")
 
     # ---- obstacles
     def _obstacle(self, ob, i: int):
@@ -405,7 +427,7 @@ class _Resolver:
             self.objects.append(SceneObject(n, model, float(g.mass), float(g.size), int(releases[j]), p,
                                             np.array(g.velocity, float), group=g.name, rotation=rotation))
             self.loc_of[n] = f"{loc} (object {j})"
-        return Group(g.name, tuple(names), (_ro(lo), _ro(hi)), patterns.min_spacing(starts), source=loc)
+        return Group(g.name, tuple(names), (_ro(lo), _ro(hi)), patterns.min_spacing(starts), source=loc, air=g.air)
 
     def _get(self, loc: str, name: str) -> SceneObject:
         o = self.by_name.get(name)

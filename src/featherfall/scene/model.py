@@ -205,6 +205,7 @@ class Group:
     region: tuple[np.ndarray, np.ndarray]
     spacing: float  # the smallest distance between two of its starts (inf for one object)
     source: str = ""
+    air: str = "own"  # "shared": planned together in one database flow (planning.oneair)
 
     def to_dict(self) -> dict:
         return {
@@ -213,6 +214,8 @@ class Group:
             "region": [_vec(self.region[0]), _vec(self.region[1])],
             "spacing": None if not np.isfinite(self.spacing) else float(self.spacing),
             "source": self.source,
+            # only when shared, so that scenes without the key digest as before (pipeline's up-to-date check)
+            **({"air": self.air} if self.air != "own" else {}),
         }
 
 

@@ -202,6 +202,7 @@ class GroupTable(_Table):
     start_frame: Frame | Annotated[list[Frame], Field(max_length=64), _exactly(2)] = 0  # a frame, or [first, last]
     velocity: Vel3 = [0.0, 0.0, 0.0]
     rotation: RotationName | None = None  # as for ObjectTable, shared by the group's objects
+    air: Literal["own", "shared"] = "own"  # "shared": the objects are planned as tracers of one database flow
 
 
 class BoxTable(_Table):

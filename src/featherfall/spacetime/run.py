@@ -26,7 +26,7 @@ from ..motion.measures import constraint_tolerance, measure_constraints
 from ..motion.report import update_report
 from ..scene import Scene
 from .problem import OptimisationProblem
-from .solver import OptimiseOptions, OptimiseResult, optimise, vortex_stretches
+from .solver import OptimiseOptions, OptimiseResult, air_stage_on, optimise, vortex_stretches
 
 CHECKPOINT = "optimize.checkpoint.npz"
 
@@ -206,6 +206,7 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
         "accepted_rollouts": res.accepted_rollouts,
         "notes": res.notes,
         "style_guard": res.style_guard,
+        "air_stage": air_stage_on(opts, scene),
         "accepted_air_steps": res.accepted_air_steps,
         "air": res.air,
         "sph": {"c0": problem.params.c0, "h": problem.params.h, "substeps": problem.params.substeps,

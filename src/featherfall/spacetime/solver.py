@@ -132,12 +132,14 @@ class OptimiseOptions:
     style_guard: bool = True
     style_guard_limit: float = 1.0
     style_guard_speed: float = 0.75
-    # the air stage (spacetime.airstage, docs/design.md): from the second pass on, the gas is set
+    # the air stage (spacetime.airstage, docs/design.md): in every pass, the gas is set
     # moving to carry the objects (the air each one's residual asks for, spread over air_sigma m and
     # air_sigma_t s, made divergence-free, the gas steered toward it within air_tau s by at most
-    # air_steer_max m/s²) and kept only if E, with the field refitted to it, is lower.  Off by default:
-    # it pays only where nearby objects move like one air (docs/design.md, "What bounds the SPH residual")
-    air_stage: bool = False
+    # air_steer_max m/s²) and kept only if E, with the field refitted to it, is lower.  None (the
+    # default): on where the scene has a group carried by one air (``air = "shared"``, planned as
+    # tracers of one database flow), off elsewhere: it pays only where nearby objects move like one
+    # air (docs/design.md, "What bounds the SPH residual" and "Groups carried by one air")
+    air_stage: bool | None = None
     air_sigma: float = 0.35
     air_sigma_t: float = 0.3
     air_tau: float = 0.15
@@ -598,6 +600,11 @@ def time_smoother(kind: np.ndarray, frames: int, shape: tuple, lam: float, cs: C
     return apply
 
 
+#: the first pass (0-based) whose force stage the air stage precedes: from the first, so that
+#: the default three passes try it three times (letters25 carried by one air: 10.5x lower SPH
+#: residual, where starting at the second pass gave 7.2x; docs/design.md)
+AIR_FROM_PASS = 0
+
 #: the share of ``field_p99`` kept free when a fitted field is capped (the objects' later moves)
 FIELD_MARGIN = 0.02
 
@@ -763,6 +770,14 @@ def _deferred_ctrl_c():
         signal.signal(signal.SIGINT, previous)
 
 
+def air_stage_on(opts: OptimiseOptions, scene) -> bool:
+    """Whether the air stage runs: ``opts.air_stage`` when set, else whether ``scene`` has a group
+    carried by one air (``[[group]] air = "shared"``)."""
+    if opts.air_stage is not None:
+        return bool(opts.air_stage)
+    return any(getattr(g, "air", "own") == "shared" for g in getattr(scene, "groups", []))
+
+
 def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, *,
              progress: Callable[[dict], None] | None = None, stop: Callable[[], bool] = lambda: False,
              start: tuple[np.ndarray, np.ndarray] | None = None, start_outer: int = 0,
@@ -785,6 +800,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     from .constraints import PathInfluence
 
     opts = opts or OptimiseOptions()
+    air_on = air_stage_on(opts, problem.scene)
     t0 = time.perf_counter()
     X, V = (problem.X0.copy(), problem.V0.copy()) if start is None else (start[0].copy(), start[1].copy())
     hard = problem.constraints
@@ -1059,7 +1075,7 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             # the vortex stretches, then the wind field to the rest of the needed force; they
             # replace the previous field only if they lower E at the current motion, and count
             # as an iteration when they do
-            if opts.air_stage and k >= 1 and problem.n_gas and not stop():
+            if air_on and k >= AIR_FROM_PASS and problem.n_gas and not stop():
                 air_trial(k)
             fitted, candidates, chosen = fit_field(needed_at(obj), last_fits)
             balls = influence.balls(k, skip=pinned)
