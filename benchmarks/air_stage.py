@@ -9,7 +9,8 @@ Without --scene the scene is one flow of the shipped leaf database: ``--leaves``
 through the same simulation over the same ``--frames`` frames (the simulation and window whose
 tracers' speeds spread most), at least 0.3 m apart at the start, airborne throughout. Their
 paths, unchanged, are the plan: leaves carried by one air. With --scene/--plan a planned scene
-is run instead (letters25: leaves whose paths come from different flows). Paper-scale gas (4/14 m,
+is run instead (letters25's plan, whose group now shares one air; a plan of each leaf on its own
+gives leaves whose paths come from different flows). Paper-scale gas (4/14 m,
 2744 particles), 5 particles per leaf, the style guard as `featherfall optimize` runs it.
 """
 

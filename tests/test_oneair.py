@@ -259,3 +259,19 @@ def test_an_unknown_air_is_refused(tmp_path):
     r = run_cli("plan", str(scene), "--out", str(tmp_path / "out"))
     assert r.returncode == 2 and "group[0].air" in r.stderr and "shared" in r.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("change, problem", [
+    (("fps = 30", "fps = 24"), "24 frames/s"),
+    (("domain = [[0, 0, 0], [4, 4, 4]]", "domain = [[0, 0, 0], [6, 4, 4]]"), "does not fit"),
+])
+def test_a_scene_the_database_flows_cannot_hold_is_refused(tmp_path, change, problem):
+    """Before any flow is run: the frame rate must be the database's, the domain fit in its box."""
+    scene = tmp_path / "s.toml"
+    scene.write_text(leaves_scene().replace(*change))
+    out = tmp_path / "out"
+    r = run_cli("plan", str(scene), "--out", str(out))
+    assert r.returncode == 2
+    line = r.stderr.strip().splitlines()[-1]
+    assert "group[0].air = 'shared'" in line and problem in line and str(scene) in line
+    assert not out.exists()

@@ -182,8 +182,7 @@ def onto_landings(P: np.ndarray, L: np.ndarray, task: GroupTask) -> tuple[np.nda
     return Q, D
 
 
-def plan_shared_group(scene, group, db, lib, *, accept: float = 1.0, simulations=None, progress=None
-                      ) -> tuple[list, dict]:
+def plan_shared_group(scene, group, db, lib, *, accept: float = 1.0, simulations=None) -> tuple[list, dict]:
     """Plan ``group``'s objects in one air (module docstring), trying the database's
     ``simulations`` (default :func:`free_simulations`).  Returns (object plans in the group's
     order — empty when no variant counts —, the report entry)."""
@@ -222,7 +221,7 @@ def plan_shared_group(scene, group, db, lib, *, accept: float = 1.0, simulations
     ground = float(scene.domain[0][1])
     spaces = [object_workspace(scene, o) for o in objs]
     best, tried, counted = None, 0, 0
-    for k, sim in enumerate(sims):
+    for sim in sims:
         flow = Flow(cfg, sim)
         P, L, A, variants = trace_in_flow(flow, tracer, task, scene.frames, scene.fps, mats, SHIFTS, lower, upper,
                                           cfg.vortex_threshold)
@@ -243,8 +242,6 @@ def plan_shared_group(scene, group, db, lib, *, accept: float = 1.0, simulations
                 best = (rank, {"simulation": int(sim), "symmetry": int(fits[g]), "shift_frames": int(shift),
                                "style_deficit": deficit, "offset_rms_m": rms, "offset_max_m": float(off.max())},
                         Q, L[vi].copy(), A[:, vi].copy(), off)
-        if progress:
-            progress(k + 1, len(sims))
     entry = {"group": group.name, "objects": len(objs), "simulations": [int(s) for s in sims],
              "variants_tried": tried, "variants_counted": counted}
     if best is None:

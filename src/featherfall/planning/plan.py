@@ -417,11 +417,11 @@ def plan_scene(scene: Scene, db_path: str | Path | None = None, *, workers: int 
     # groups carried by one air (planning.oneair) first, together; every other object on its own
     shared_plans: dict[int, ObjectPlan] = {}
     shared_report = []
+    from .oneair import SharedAirError, plan_shared_group
+
     for g in scene.groups:
         if g.air != "shared":
             continue
-        from .oneair import SharedAirError, plan_shared_group
-
         lib = lib or SegmentLibrary.from_database(db)
         try:
             got, entry = plan_shared_group(scene, g, db, lib, accept=SHARED_ACCEPT)
