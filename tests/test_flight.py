@@ -263,14 +263,20 @@ def test_flutter_tumble_transition_of_strips_lies_between_0p5_and_1p5(tilt):
 
 def test_discs_flutter_and_tumble_either_side_of_field_et_als_boundary():
     """Field, Klaus, Moore & Nori (Nature 1997): falling discs tumble above I*_F = π ρ_d h /
-    (64 ρ d) ≈ 0.04 and flutter below.  Here a 10 cm disc flutters at I*_F = 0.02 and tumbles at
-    I*_F = 0.08."""
+    (64 ρ d) ≈ 0.04 and flutter below.  Here a 10 cm disc flutters without ever turning over at
+    I*_F = 0.02 and turns over again and again (about 5 times a second) at I*_F = 0.08.  Whether
+    those turnovers keep one sense (tumble) or change it now and then (the chaotic band Field et
+    al. saw near the boundary) hangs on the last bits of the arithmetic at this I*_F, so the test
+    asks for the turnovers, not for the sense, and from three starting tilts."""
     d = 0.1
     P = aero_plate(ellipse_plate(d / 2, d / 2))
-    for istar_f, regime in ((0.02, "flutter"), (0.08, "tumble")):
-        mass = istar_f * 64 / math.pi * RHO * d * P.area
-        fl = _fall(P, mass, 15.0, axis=(0.6, 0, 0.8))
-        assert motion_regime(fl.orientations[90:], P.normal)["regime"] == regime, istar_f
+    for tilt in (14.99, 15.0, 20.0):
+        lo = _fall(P, 0.02 * 64 / math.pi * RHO * d * P.area, tilt, axis=(0.6, 0, 0.8))
+        hi = _fall(P, 0.08 * 64 / math.pi * RHO * d * P.area, tilt, axis=(0.6, 0, 0.8))
+        rl = motion_regime(lo.orientations[90:], P.normal)
+        rh = motion_regime(hi.orientations[90:], P.normal)
+        assert rl["regime"] == "flutter" and rl["turnovers"] == 0, tilt
+        assert rh["regime"] in ("tumble", "chaotic") and rh["turnovers"] >= 20, tilt   # 7 s of fall
 
 
 @pytest.mark.parametrize("tilt", [15.0, -25.0, 35.0])

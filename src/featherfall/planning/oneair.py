@@ -147,15 +147,14 @@ def trace_in_flow(flow, tracer, task: GroupTask, frames: int, fps: float, mats: 
             lab = annotate(pf, t0 + dt, flow.forces, flow.dx, vortex_threshold)
         hit = alive & (x[..., 1] <= land_y[None])
         x[..., 1] = np.where(hit, land_y[None], x[..., 1])
-        for k, (vi, i) in enumerate(live):
-            f = sf[vi]
-            if 0 < f < frames:
-                A[f, vi, i] = lab[k]
-        for vi in range(nv):
-            f = sf[vi]
-            if 0 < f < frames:
-                m = alive[vi] | done[vi]
-                P[f, vi] = np.where(m[:, None], x[vi], P[f - 1, vi])
+        if len(live):
+            f = sf[live[:, 0]]
+            on = (f > 0) & (f < frames)
+            A[f[on], live[on, 0], live[on, 1]] = lab[on]
+        vis = np.flatnonzero((sf > 0) & (sf < frames))  # the variants recording this step
+        f = sf[vis]
+        moving = (alive | done)[vis, :, None]
+        P[f, vis] = np.where(moving, x[vis], P[f - 1, vis])
         L[hit] = np.broadcast_to(sf[:, None], L.shape)[hit]
         done |= hit
         alive &= ~hit
@@ -204,9 +203,9 @@ def plan_shared_group(scene, group, db, lib, *, accept: float = 1.0, simulations
     c = 0.5 * (lo_db + hi_db)
     corners = np.array([[x, y, z] for x in (lo_sc[0], hi_sc[0]) for y in (lo_sc[1], hi_sc[1])
                         for z in (lo_sc[2], hi_sc[2])])
+    turned = np.einsum("gji,kj->gki", mats, corners - c) + c  # the scene's corners in each flow's frame
     fits = [g for g in range(len(mats))
-            if np.all((mats[g].T @ (corners - c).T).T + c >= lo_db - 1e-9)
-            and np.all((mats[g].T @ (corners - c).T).T + c <= hi_db + 1e-9)]
+            if np.all(turned[g] >= lo_db - 1e-9) and np.all(turned[g] <= hi_db + 1e-9)]
     if not fits:
         raise SharedAirError(f"{task.source}: the scene's domain does not fit in the database's flows' box "
                              f"{lo_db.tolist()}–{hi_db.tolist()}")
