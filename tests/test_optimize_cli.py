@@ -80,20 +80,48 @@ def test_a_plan_of_another_scene_is_refused(planned, tmp_path):
     assert len(lines) == 1 and "plan.npz" in lines[0] and "not in the scene" in lines[0]
 
 
-def test_ctrl_c_writes_the_best_iterate_and_a_rerun_resumes(planned, tmp_path):
+def _resumable(planned, out):
     scene, d = planned
-    out = tmp_path / "o"
-    cmd = [sys.executable, "-m", "featherfall.cli", "optimize", str(scene), "--plan", str(d / "plan.npz"),
-           "--out", str(out), "--gas-spacing", "1.0", "--particles-per-object", "3", "--outer", "3",
-           "--iterations", "200"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300  # a fresh clone compiles its kernels first
-    seen = ""
-    while time.time() < deadline and "iteration 3:" not in seen:
+    return [sys.executable, "-m", "featherfall.cli", "optimize", str(scene), "--plan", str(d / "plan.npz"),
+            "--out", str(out), "--gas-spacing", "1.0", "--particles-per-object", "3", "--outer", "3",
+            "--iterations", "3"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(planned, tmp_path_factory):
+    """The run the interrupted ones are compared with: the same command, left alone."""
+    out = tmp_path_factory.mktemp("whole")
+    r = subprocess.run(_resumable(planned, out), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _same_run(a, b):
+    """Two runs' optimized.npz equal bit for bit, and their reports' histories equal."""
+    with np.load(a / "optimized.npz") as za, np.load(b / "optimized.npz") as zb:
+        assert za.files == zb.files
+        for k in za.files:
+            assert np.array_equal(za[k], zb[k]), k
+    ra, rb = (json.loads((d / "report.json").read_text())["optimization"] for d in (a, b))
+    for k in ("cost", "terms", "pass_starts", "iterations", "vortices", "wind", "style_guard", "notes"):
+        assert ra[k] == rb[k], k
+
+
+def _read_until(proc, text, deadline, seen=""):
+    while time.time() < deadline and text not in seen:
         line = proc.stderr.readline()
         if not line:
             break
         seen += line
+    return seen
+
+
+def test_ctrl_c_writes_the_best_iterate_and_the_rerun_ends_as_the_uninterrupted_run(planned, uninterrupted,
+                                                                                 tmp_path):
+    out = tmp_path / "o"
+    cmd = _resumable(planned, out)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = _read_until(proc, "iteration 3:", time.time() + 300)  # a fresh clone compiles its kernels first
     assert "iteration 3:" in seen, seen[-2000:]
     proc.send_signal(signal.SIGINT)
     stdout, _ = proc.communicate(timeout=120)
@@ -102,53 +130,63 @@ def test_ctrl_c_writes_the_best_iterate_and_a_rerun_resumes(planned, tmp_path):
     assert (out / "optimized.npz").exists() and (out / "optimize.checkpoint.npz").exists()
     sec = json.loads((out / "report.json").read_text())["optimization"]
     assert sec["interrupted"] and all(c["satisfied"] for c in sec["constraints"])
-    # the same command again resumes from the checkpoint (interrupt it once it says so)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    seen = ""
-    while time.time() < deadline + 300 and "resuming from" not in seen:
-        line = proc.stderr.readline()
-        if not line:
-            break
-        seen += line
-    assert "resuming from" in seen
-    while time.time() < deadline + 300 and "iteration" not in seen.split("resuming from")[1]:
-        line = proc.stderr.readline()
-        if not line:
-            break
-        seen += line
-    proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=120)
+    # the same command again goes on from the last boundary between stages that the run reached
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "resuming from" in r.stderr and "pass " in r.stderr.split("resuming from")[1].splitlines()[0]
     assert json.loads((out / "report.json").read_text())["optimization"]["resumed"] is True
+    assert not (out / "optimize.checkpoint.npz").exists()
+    _same_run(out, uninterrupted)
 
 
-def test_a_kill_9_after_a_pass_loses_only_the_pass_in_progress(planned, tmp_path):
-    """SIGKILL (no handler runs) once the first pass has ended: its checkpoint is on disk, and the
-    same command resumes at the second pass and finishes the remaining two."""
-    scene, d = planned
+def test_a_kill_9_after_a_pass_resumes_to_the_uninterrupted_run_bit_for_bit(planned, uninterrupted, tmp_path):
+    """SIGKILL (no handler runs) once the first pass has ended: its checkpoint, the solver's whole
+    state, is on disk, and the same command resumes at the second pass and writes what the run left
+    alone wrote (it used to carry only positions and velocities and end 0.11 mm away)."""
     out = tmp_path / "o"
-    cmd = [sys.executable, "-m", "featherfall.cli", "optimize", str(scene), "--plan", str(d / "plan.npz"),
-           "--out", str(out), "--gas-spacing", "1.0", "--particles-per-object", "3", "--outer", "3",
-           "--iterations", "3"]
+    cmd = _resumable(planned, out)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline, seen = time.time() + 300, ""
-    while time.time() < deadline and "pass 1 done" not in seen:
-        line = proc.stderr.readline()
-        if not line:
-            break
-        seen += line
+    seen = _read_until(proc, "pass 1 done", time.time() + 300)
     assert "pass 1 done" in seen, seen[-2000:]
     proc.kill()
     proc.communicate(timeout=60)
     assert proc.returncode == -signal.SIGKILL
     ck = out / "optimize.checkpoint.npz"
+    from featherfall.spacetime.checkpoint import SolverState
+
     with np.load(ck) as z:
-        assert int(z["outer"]) >= 1
+        st = SolverState.from_arrays(z)
+    assert (st.outer, st.phase) >= (1, 0)
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "resuming from" in r.stderr
     sec = json.loads((out / "report.json").read_text())["optimization"]
-    assert sec["resumed"] is True and sec["passes"] <= 2 and all(c["satisfied"] for c in sec["constraints"])
+    assert sec["resumed"] is True and all(c["satisfied"] for c in sec["constraints"])
     assert not ck.exists()
+    _same_run(out, uninterrupted)
+
+
+def test_a_checkpoint_of_the_old_layout_is_said_and_passed_over(planned, tmp_path):
+    """A checkpoint that holds only positions and velocities (the layout before the whole state) is
+    not resumed from: it could not give the uninterrupted run."""
+    scene, d = planned
+    out = tmp_path / "o"
+    out.mkdir()
+    from featherfall.scene import load_scene
+    from featherfall.spacetime.run import CHECKPOINT, _digest
+    from featherfall.spacetime.solver import OptimiseOptions
+
+    opts = OptimiseOptions(outer=1, iterations=2)
+    digest = _digest(load_scene(scene), d / "plan.npz", opts, {"gas_spacing": 1.0, "ppo": 3})
+    with np.load(d / "plan.npz") as p:
+        np.savez(out / CHECKPOINT, X=p["positions"], V=p["velocities"], outer=np.int64(0), digest=np.array(digest))
+    r = run_cli("optimize", scene, "--plan", d / "plan.npz", "--out", out, "--gas-spacing", "1.0",
+                "--particles-per-object", "3", "--outer", "1", "--iterations", "2")
+    assert r.returncode == 0, r.stderr
+    said = [ln for ln in (r.stdout + r.stderr).splitlines() if "older layout" in ln]
+    assert len(said) == 1 and CHECKPOINT in said[0], r.stdout + r.stderr
+    sec = json.loads((out / "report.json").read_text())["optimization"]
+    assert not sec["resumed"] and "older layout" in sec["checkpoint_not_resumed"]
 
 
 def test_constraints_no_motion_can_meet_are_reported_by_name(tmp_path):

@@ -3,9 +3,11 @@ section out, with checkpoints, resume and a clean Ctrl-C (§5).
 
 ``DIR/optimized.npz`` has the layout of ``plan.npz`` (object centres of mass, their SPH
 velocities, identity orientations, the plan's annotations).  A checkpoint
-(``DIR/optimize.checkpoint.npz``: all particle states, the outer pass, a digest of the inputs)
-is written atomically every ``checkpoint_seconds`` and at the end of each outer pass; a rerun
-with the same inputs resumes from it, and a finished run removes it.
+(``DIR/optimize.checkpoint.npz``: the solver's whole state at a boundary between stages,
+:mod:`featherfall.spacetime.checkpoint`, and a digest of the inputs) is written atomically at the
+first boundary ``checkpoint_seconds`` after the last, at the end of each outer pass and on Ctrl-C;
+a rerun with the same inputs resumes from it and ends with the uninterrupted run's result, bit for
+bit; a finished run removes it.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from ..motion.file import save_plan_file, velocities_of
 from ..motion.measures import constraint_tolerance, measure_constraints
 from ..motion.report import update_report
 from ..scene import Scene
+from .checkpoint import SolverState
 from .problem import OptimisationProblem
 from .solver import OptimiseOptions, OptimiseResult, air_stage_on, optimise, vortex_stretches
 
@@ -136,16 +139,16 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
                                             particles_per_object=particles_per_object)
     digest = _digest(scene, Path(plan_path), opts, {"gas_spacing": gas_spacing, "ppo": particles_per_object})
     ck = out / CHECKPOINT
-    start, start_outer, resumed, ck_problem = None, 0, False, None
+    resume, resumed, ck_problem = None, False, None
     if ck.exists():
         import zipfile
 
         try:
             with np.load(ck, allow_pickle=False) as z:
                 if str(z["digest"]) == digest:
-                    start, start_outer, resumed = (z["X"], z["V"]), int(z["outer"]), True
+                    resume, resumed = SolverState.from_arrays(z), True
                     if message:
-                        message(f"resuming from {ck} (outer pass {start_outer + 1})")
+                        message(f"resuming from {ck} ({resume.where})")
                 else:
                     ck_problem = f"{ck}: a checkpoint of other inputs (scene, plan or options changed); starting afresh"
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
@@ -154,21 +157,24 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
             message(ck_problem)
     last = {"t": time.perf_counter()}
 
-    def on_iterate(X, V, outer):
-        if time.perf_counter() - last["t"] >= checkpoint_seconds:
-            _atomic_savez(ck, X=X, V=V, outer=np.int64(outer), digest=np.array(digest))
-            last["t"] = time.perf_counter()
-
-    def on_pass_end(X, V, next_outer):
-        _atomic_savez(ck, X=X, V=V, outer=np.int64(next_outer), digest=np.array(digest))
+    def write_checkpoint(st: SolverState) -> None:
+        _atomic_savez(ck, digest=np.array(digest), **st.to_arrays())
         last["t"] = time.perf_counter()
-        if message:
-            message(f"pass {next_outer} done: checkpoint written to {ck}")
+
+    def on_state(st: SolverState) -> None:
+        """Every boundary's state: written at each pass's end, and otherwise at the first boundary
+        ``checkpoint_seconds`` after the last write."""
+        if st.phase == 0 and st.outer > 0 and not (resume is not None and st.outer == resume.outer
+                                                    and resume.phase == 0):
+            write_checkpoint(st)
+            if message:
+                message(f"pass {st.outer} done: checkpoint written to {ck}")
+        elif time.perf_counter() - last["t"] >= checkpoint_seconds:
+            write_checkpoint(st)
 
     c0, v0 = _object_states(problem, problem.X0, problem.V0)
     before = group_coherence(c0, velocities_of(c0, scene.fps))
-    res: OptimiseResult = optimise(problem, opts, progress=progress, start=start, start_outer=start_outer,
-                                   on_iterate=on_iterate, on_pass_end=on_pass_end,
+    res: OptimiseResult = optimise(problem, opts, progress=progress, resume=resume, on_state=on_state,
                                    style=style_score(scene, plan_path, problem.names, opts.style_guard_speed)
                                    if opts.style_guard else None)
     centres, cvel = _object_states(problem, res.X, res.V)
@@ -185,7 +191,8 @@ def run_optimisation(scene: Scene, plan_path: str | Path, out_dir: str | Path, o
     save_plan_file(out / "optimized.npz", problem.names, scene.fps, centres, cvel, q, problem.annotations,
                    resting=problem.resting)
     if res.interrupted:
-        _atomic_savez(ck, X=res.X, V=res.V, outer=np.int64(res.outer_reached), digest=np.array(digest))
+        if res.state is not None:  # the last boundary the run reached: a rerun goes on from there
+            write_checkpoint(res.state)
     else:
         ck.unlink(missing_ok=True)
     cons = measure_constraints(scene, problem.names, centres, cvel)

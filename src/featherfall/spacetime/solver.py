@@ -195,6 +195,7 @@ class OptimiseResult:
     style_guard: dict | None = None  # the guard's limit, scores and cuts (None: no guard)
     accepted_air_steps: int = 0  # air-stage candidates that, with their refitted field, lowered E
     air: list[dict] = field(default_factory=list)  # each air-stage candidate's figures and whether it was kept
+    state: "SolverState | None" = None  # the last stage boundary's whole state (a checkpoint resumes from it)
 
 
 class NeighbourOperators:
@@ -634,12 +635,20 @@ class StyleGuard:
     the style."""
 
     def __init__(self, score: Callable[[np.ndarray], float], problem: OptimisationProblem, X: np.ndarray,
-                 limit: float = 1.0):
+                 limit: float = 1.0, restore: dict | None = None):
         self.score, self.problem = score, problem
+        if restore is not None:  # a resumed run's guard: the limit and counters of the run it goes on
+            for k in ("plan", "start", "limit", "cut", "refused", "refused_steps"):
+                setattr(self, k, restore[k])
+            return
         self.plan = float(score(problem.centres(problem.X0)))
         self.start = float(score(problem.centres(X)))
         self.limit = max(limit, self.plan, self.start)
         self.cut = self.refused = self.refused_steps = 0
+
+    def state(self) -> dict:
+        """The limit and counters (a checkpoint's part; ``restore`` takes it)."""
+        return {k: getattr(self, k) for k in ("plan", "start", "limit", "cut", "refused", "refused_steps")}
 
     def deficit(self, X: np.ndarray, window: tuple[int, np.ndarray] | None = None) -> float:
         """Score of the iterate X, or of X with frames a.. replaced by ``window`` = (a, Xw)."""
@@ -793,15 +802,16 @@ def air_stage_on(opts: OptimiseOptions, scene) -> bool:
 
 def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, *,
              progress: Callable[[dict], None] | None = None, stop: Callable[[], bool] = lambda: False,
-             start: tuple[np.ndarray, np.ndarray] | None = None, start_outer: int = 0,
-             on_iterate: Callable[[np.ndarray, np.ndarray, int], None] | None = None,
-             on_pass_end: Callable[[np.ndarray, np.ndarray, int], None] | None = None,
+             resume: "SolverState | None" = None,
+             on_state: Callable[["SolverState"], None] | None = None,
              style: Callable[[np.ndarray], float] | None = None) -> OptimiseResult:
-    """Run the alternating optimisation (§5) from the plan (or ``start``, resuming at outer pass
-    ``start_outer``).  ``on_iterate(X, V, outer)`` sees every accepted iterate (checkpoints);
-    ``on_pass_end(X, V, next_outer)`` the iterate at the end of each pass that another follows;
-    Ctrl-C (in the main thread) ends the run at the next check between steps and returns the last
-    accepted iterate with ``interrupted`` set; a second Ctrl-C stops at once.  ``style`` (the
+    """Run the alternating optimisation (§5) from the plan, or from ``resume``: a
+    :class:`~featherfall.spacetime.checkpoint.SolverState` taken by an earlier run of the same
+    problem and options, from which this run goes on exactly as that run did (bit for bit).
+    ``on_state(state)`` sees the whole state at every boundary between stages (checkpoints; the
+    result's ``state`` is the last one).  Ctrl-C (in the main thread) ends the run at the next
+    check between steps and returns the last accepted iterate with ``interrupted`` set; a second
+    Ctrl-C stops at once.  ``style`` (the
     objects' centres (frames, objects, 3) → a score, at most 1 within the style) turns on the
     style guard (:class:`StyleGuard`, ``opts.style_guard``).
 
@@ -810,16 +820,22 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     order, each with the projected forward sweep and up to ``iterations`` projected L-BFGS (or
     gradient) steps; the passes end once converged (``tol``) or after ``outer``.  Every accepted
     step lowers E."""
+    from .checkpoint import WINDOWS, SolverState
     from .constraints import PathInfluence
 
     opts = opts or OptimiseOptions()
     air_on = air_stage_on(opts, problem.scene)
     t0 = time.perf_counter()
-    X, V = (problem.X0.copy(), problem.V0.copy()) if start is None else (start[0].copy(), start[1].copy())
     hard = problem.constraints
-    X, V = hard.project(X, V)
+    if resume is None:
+        X, V = hard.project(problem.X0.copy(), problem.V0.copy())
+    else:  # the iterate as the run left it (projected then)
+        X, V = resume.X.copy(), resume.V.copy()
+    start_outer, start_phase = (0, 0) if resume is None else (resume.outer, resume.phase)
     F = len(X)
-    guard = StyleGuard(style, problem, X, opts.style_guard_limit) if style is not None and opts.style_guard else None
+    guard = None
+    if style is not None and opts.style_guard:
+        guard = StyleGuard(style, problem, X, opts.style_guard_limit, restore=resume.guard if resume else None)
     influence = PathInfluence(problem.planned, opts.path_radius, opts.path_growth, opts.path_drop)
     pinned = {(b.object, b.frame) for b in hard.balls if b.kind == "position"}
     cost, terms, cerr = [], [], []
@@ -847,8 +863,6 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         if progress:
             progress({"iteration": state["n"], "outer": state["outer"], "cost": float(e), **parts,
                       "constraint_error": err})
-        if on_iterate and not begin:
-            on_iterate(Xc, Vc, state["outer"])
 
     obj: Objective | None = None
     totals: _Totals | None = None
@@ -857,10 +871,13 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
 
     base: dict = {}  # the object particles' predictions at the current X, V and field ({} if stale)
 
-    def objective(vs, wd, ext=None):
-        """The objective under vortices vs and wind wd (``ext``: their external_field at X, if known)."""
-        o = Objective(problem, opts, ext if ext is not None else external_field(vs, X, dt, wd), cache_frames=cache)
-        o.refresh_neighbours(X, keep=cache + 4 * opts.w + 2)
+    def objective(vs, wd, ext=None, at=None):
+        """The objective under vortices vs and wind wd at positions ``at`` (default X; ``ext``: their
+        external_field there, if known)."""
+        at = X if at is None else at
+        o = Objective(problem, opts, ext if ext is not None else external_field(vs, at, dt, wd), cache_frames=cache)
+        o.refresh_neighbours(at, keep=cache + 4 * opts.w + 2)
+        o.built_at = at.copy()  # a checkpoint's record of where its field and neighbour sets were taken
         return o
 
     def full(o, Xs, Vs):
@@ -1067,6 +1084,47 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             notes.append(f"pass {k + 1}: the air stage's candidate did not lower E; the gas kept its motion")
         air_log.append({"pass": k + 1, **info, "E_before": before, "E_after": e_new, "kept": kept})
 
+    last_state: list[SolverState] = []
+
+    def take_state(k, phase, rounds=0):
+        """The whole state at the boundary before stage ``phase`` of pass k (checkpoint.PHASES);
+        none after a stage that a stop cut short."""
+        if stop():
+            return
+        fresh_base = bool(base)
+        st = SolverState(
+            outer=k, phase=phase, rounds=rounds, X=X.copy(), V=V.copy(),
+            field_at=None if obj is None else obj.built_at, vortices=list(vortices), wind=wind,
+            totals=None if totals is None else dict(totals.parts), base_fresh=fresh_base,
+            predicted_v=None if fresh_base or obj is None or obj.predicted_v is None else obj.predicted_v.copy(),
+            trust=float(trust["x"]), fits=dict(last_fits), guard=guard.state() if guard is not None else None,
+            rejected=0 if obj is None else int(obj.rejected),
+            history={"cost": list(cost), "terms": [dict(t) for t in terms], "cerr": list(cerr),
+                     "pass_starts": list(pass_starts), "n": state["n"], "counters": dict(counters),
+                     "notes": list(notes), "air": [dict(a) for a in air_log]})
+        last_state[:] = [st]
+        if on_state is not None:
+            on_state(st)
+
+    if resume is not None:
+        # the run that took the state, rebuilt: its objective at the positions it was built at (its
+        # external field and neighbour sets), E's terms as it kept them, its predictions at X, V
+        vortices, wind, trust["x"] = list(resume.vortices), resume.wind, resume.trust
+        last_fits.update(resume.fits)
+        h = resume.history
+        cost[:], terms[:], cerr[:], pass_starts[:] = h["cost"], h["terms"], h["cerr"], h["pass_starts"]
+        state["n"] = int(h["n"])
+        counters.update(h["counters"])
+        notes[:], air_log[:] = h["notes"], h["air"]
+        if resume.field_at is not None:
+            obj = objective(vortices, wind, at=resume.field_at)
+            obj.rejected = resume.rejected
+            totals = _Totals(obj, resume.totals)
+            if resume.base_fresh:
+                _, _, base, obj.predicted_v = full(obj, X, V)
+            else:
+                obj.predicted_v = resume.predicted_v
+
     ctrl_c = _deferred_ctrl_c()  # a Ctrl-C stops at the next check, with X, V consistent
     pressed, user_stop = ctrl_c.__enter__(), stop
 
@@ -1076,62 +1134,73 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
     try:
         for k in range(start_outer, opts.outer):
             state["outer"] = k
-            if obj is not None:
-                counters["rejected"] += obj.rejected
-                obj.rejected = 0
-            if totals is None:
-                obj, totals = fresh(vortices, wind)
+            phase = start_phase if k == start_outer else 0
+            if phase == 0:
+                take_state(k, 0)
+                if obj is not None:
+                    counters["rejected"] += obj.rejected
+                    obj.rejected = 0
                 if totals is None:
-                    raise FloatingPointError("the SPH prediction of the starting motion is not finite")
-                base = obj.kept
-            record(totals.value, totals.parts, X, V, begin=True)  # the pass's start
-            # force stage (the field's parameters are variables of S too): vortices fitted along
-            # the vortex stretches, then the wind field to the rest of the needed force; they
-            # replace the previous field only if they lower E at the current motion, and count
-            # as an iteration when they do
-            if air_on and k >= AIR_FROM_PASS and problem.n_gas and not stop():
-                air_trial(k)
-            fitted, candidates, chosen = fit_field(needed_at(obj), last_fits)
+                    obj, totals = fresh(vortices, wind)
+                    if totals is None:
+                        raise FloatingPointError("the SPH prediction of the starting motion is not finite")
+                    base = obj.kept
+                record(totals.value, totals.parts, X, V, begin=True)  # the pass's start
+                if air_on and k >= AIR_FROM_PASS and problem.n_gas and not stop():
+                    air_trial(k)
+                take_state(k, 1)
             balls = influence.balls(k, skip=pinned)
             cs = ConstraintSet(balls + hard.balls, hard.members, hard.weights)
-            rounds = opts.object_rounds
-            if candidates and not stop():
-                vs, wd = candidates[0]
-                obj.predictor.clear()  # one objective's kept forward passes at a time
-                joint = None
-                if rounds > 0 and base:
-                    # the refitted field together with the first object candidate, its predictions
-                    # corrected for the field's change by the object model: one exact evaluation
-                    # for both (docs/design.md); if E does not fall, the field is tried alone
-                    o_new, kept_trust = objective(vs, wd, chosen), trust["x"]
-                    joint = candidate(o_new, cs, spatial_of(o_new), external_base=obj.external)
-                    if joint is None:
-                        trust["x"] = kept_trust  # the refusal may be the field's: the trust region stays
-                if joint is not None:
-                    obj, vortices, wind = o_new, vs, wd
-                    accept(obj, *joint[1:])
-                    counters["fields"] += 1
-                    rounds -= 1
-                    record(totals.value, totals.parts, X, V)
-                else:
-                    o_new, t_new = fresh(vs, wd, chosen)
-                    o_new.predictor.clear()
-                    if t_new is not None and t_new.value < totals.value:
-                        obj, totals, vortices, wind = o_new, t_new, vs, wd
-                        base = obj.kept
+            rounds = opts.object_rounds if phase <= 1 else resume.rounds
+            if phase <= 1:
+                # force stage (the field's parameters are variables of S too): vortices fitted along
+                # the vortex stretches, then the wind field to the rest of the needed force; they
+                # replace the previous field only if they lower E at the current motion, and count
+                # as an iteration when they do
+                fitted, candidates, chosen = fit_field(needed_at(obj), last_fits)
+                if candidates and not stop():
+                    vs, wd = candidates[0]
+                    obj.predictor.clear()  # one objective's kept forward passes at a time
+                    joint = None
+                    if rounds > 0 and base:
+                        # the refitted field together with the first object candidate, its predictions
+                        # corrected for the field's change by the object model: one exact evaluation
+                        # for both (docs/design.md); if E does not fall, the field is tried alone
+                        o_new, kept_trust = objective(vs, wd, chosen), trust["x"]
+                        joint = candidate(o_new, cs, spatial_of(o_new), external_base=obj.external)
+                        if joint is None:
+                            trust["x"] = kept_trust  # the refusal may be the field's: the trust region stays
+                    if joint is not None:
+                        obj, vortices, wind = o_new, vs, wd
+                        accept(obj, *joint[1:])
                         counters["fields"] += 1
+                        rounds -= 1
                         record(totals.value, totals.parts, X, V)
                     else:
-                        notes.append(f"pass {k + 1}: no refitted force field ({len(fitted)} vortices fitted) "
-                                     f"lowered E; kept the previous")
-                del o_new, chosen
-            if rounds > 0:
-                object_stage(cs, rounds)
-            for a, b in windows if opts.iterations > 0 else ():  # window sweeps are off by default
+                        o_new, t_new = fresh(vs, wd, chosen)
+                        o_new.predictor.clear()
+                        if t_new is not None and t_new.value < totals.value:
+                            obj, totals, vortices, wind = o_new, t_new, vs, wd
+                            base = obj.kept
+                            counters["fields"] += 1
+                            record(totals.value, totals.parts, X, V)
+                        else:
+                            notes.append(f"pass {k + 1}: no refitted force field ({len(fitted)} vortices fitted) "
+                                         f"lowered E; kept the previous")
+                    del o_new, chosen
+                take_state(k, 2, rounds)
+            if phase <= 2:
+                if rounds > 0:
+                    object_stage(cs, rounds)
+                take_state(k, 3)
+            for w, (a, b) in enumerate(windows if opts.iterations > 0 else ()):  # off by default
+                if WINDOWS + w < phase:
+                    continue  # done before the state this run resumed from
                 if stop():
                     break
                 _window_stage(obj, cs, X, V, a, b, opts, opts.iterations, totals, record, stop, counters, guard)
                 base, obj.predicted_v = {}, None
+                take_state(k, WINDOWS + w + 1)
             if stop():
                 interrupted = True
                 break
@@ -1139,8 +1208,6 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
             if not balls and start_e - totals.value < opts.tol * start_e:
                 converged = True  # the last pass under the final constraints gained less than tol
                 break
-            if on_pass_end and k + 1 < opts.outer:
-                on_pass_end(X, V, k + 1)
     except KeyboardInterrupt:
         interrupted = True
     except SystemError as exc:  # a second Ctrl-C inside a compiled kernel's helper
@@ -1158,4 +1225,5 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
                           pass_starts=pass_starts, wind=wind, accepted_fields=counters["fields"],
                           accepted_object_steps=counters["objects"], converged=converged,
                           style_guard=guard.report(X) if guard is not None else None,
-                          accepted_air_steps=counters["air"], air=air_log)
+                          accepted_air_steps=counters["air"], air=air_log,
+                          state=last_state[0] if last_state else None)
