@@ -22,6 +22,7 @@ CASES = [
     [sys.executable, str(HERE / "build_db.py"), "--preset", "tiny", "--workers", "2", "--reference-workers", "0"],
     [sys.executable, str(HERE / "build_db.py"), "--preset", "default", "--workers", "2"],
     [sys.executable, str(HERE / "startup.py")],
+    [sys.executable, str(HERE / "startup.py"), "--cold", "--repeats", "3"],
     [sys.executable, str(HERE / "core_sharing.py")],
     [sys.executable, str(HERE / "scaling.py"), "--counts", "25", "250"],
     [sys.executable, str(HERE / "falling_plates.py")],

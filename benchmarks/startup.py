@@ -6,8 +6,10 @@ One untimed run first fills the kernel cache; the median of ``--repeats`` runs f
 
 ``--src DIR`` runs the package found in DIR (e.g. a checkout of an older commit) instead of the
 installed one.  ``--compare DIR`` times the installed package and the one in DIR alternately, run
-by run, and prints both medians and their ratio (the fair way on a noisy machine).  Prints one
-JSON line per case.
+by run, and prints both medians and their ratio (the fair way on a noisy machine).  ``--cold``
+times the first ``plan scenes/maze.toml`` of a new checkout: with empty kernel and model caches (no
+set-up warm-up), then after the set-up's warm-up run (scripts/setup.sh), in fresh cache folders.
+Prints one JSON line per case.
 """
 
 from __future__ import annotations
@@ -48,7 +50,10 @@ def main() -> None:
     ap.add_argument("--label", default="current")
     ap.add_argument("--compare", type=Path, default=None,
                     help="also time the package under this folder, alternating run by run")
+    ap.add_argument("--cold", action="store_true", help="the first plan before and after the set-up's warm-up")
     a = ap.parse_args()
+    if a.cold:
+        return cold(a.repeats)
     if a.compare is not None:
         return compare(a.compare, a.repeats)
     env = dict(os.environ)
@@ -93,6 +98,33 @@ def compare(src: Path, repeats: int) -> None:
             print(json.dumps({"case": f"startup_{name}", "now_median": m_now, "then_median": m_then,
                               "now_min": min(now), "then_min": min(then), "ratio_now_to_then": m_now / m_then,
                               "repeats": repeats, "then_src": str(src)}), flush=True)
+
+
+WARM_UP = ["run", str(ROOT / "scenes" / "maze.toml"), "--gas-spacing", "1.0", "--outer", "1", "--iterations", "1",
+           "--width", "320", "--height", "180"]  # the set-up's (scripts/setup.sh)
+
+
+def cold(repeats: int) -> None:
+    """``repeats`` rounds, each in new cache folders: the first plan of the maze with nothing cached,
+    its second, then (new folders again) the set-up's warm-up and the first plan after it."""
+    firsts, seconds, warmed, warm_up = [], [], [], []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            t = Path(tmp)
+            env = dict(os.environ, NUMBA_CACHE_DIR=str(t / "numba"), FEATHERFALL_CACHE_DIR=str(t / "cache"))
+            args = _cases(t)["plan_maze"]
+            firsts.append(_run(args, env))
+            seconds.append(_run(args, env))
+        with tempfile.TemporaryDirectory() as tmp:
+            t = Path(tmp)
+            env = dict(os.environ, NUMBA_CACHE_DIR=str(t / "numba"), FEATHERFALL_CACHE_DIR=str(t / "cache"))
+            warm_up.append(_run(WARM_UP + ["--out", str(t / "warm")], env))
+            warmed.append(_run(_cases(t)["plan_maze"], env))
+    med = statistics.median
+    print(json.dumps({"case": "startup_plan_maze_cold", "first_without_warm_up_median": med(firsts),
+                      "second_median": med(seconds), "first_after_warm_up_median": med(warmed),
+                      "first_after_warm_up_min": min(warmed), "warm_up_seconds_median": med(warm_up),
+                      "repeats": repeats}), flush=True)
 
 
 if __name__ == "__main__":

@@ -46,5 +46,17 @@ fi
 bash scripts/setup_node_tools.sh
 bash scripts/setup_system_gl.sh "$VENV/bin/python"
 bash scripts/setup_blender.sh
+# Compile the kernels once, here: Numba keeps them beside the sources, so the first command after
+# the set-up is as fast as the second (cold, `featherfall plan scenes/maze.toml` spent ~10 s compiling
+# and a whole run ~40 s).  One small run of every stage compiles what the commands use.
+echo "setup: compiling featherfall's kernels once (about a minute)"
+warm=$(mktemp -d)
+if "$VENV/bin/featherfall" run scenes/maze.toml --out "$warm/maze" --gas-spacing 1.0 --outer 1 \
+     --iterations 1 --width 320 --height 180 >"$warm/log" 2>&1; then
+  rm -rf "$warm"
+else
+  echo "setup: warning: compiling the kernels in advance failed ($warm/log); they compile on first use instead:" >&2
+  tail -n 3 "$warm/log" >&2
+fi
 touch "$STAMP"
 echo "setup: $VENV ready ($("$VENV/bin/python" --version))"

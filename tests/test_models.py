@@ -391,3 +391,38 @@ def test_procedural_triangulation_keeps_outline_and_polylines_as_edges(monkeypat
             on = on[np.argsort(t[on])]
             assert len(on) >= 2
             assert all(tuple(sorted((int(i), int(j)))) in edges for i, j in zip(on[:-1], on[1:]))
+
+
+def test_a_built_in_mesh_is_kept_between_runs_bit_for_bit(tmp_path, monkeypatch, capsys):
+    """The cache folder keeps a built-in model's mesh: read back it is the built one, bit for bit;
+    once kept, the builder is not called again; a damaged entry is said in one line, built again
+    and replaced."""
+    import featherfall.models as models
+
+    monkeypatch.setenv("FEATHERFALL_CACHE_DIR", str(tmp_path))
+    built = BUILDERS["maple"](size=0.1, seed=2)
+    first = models.model_mesh("maple", 0.1, 2)
+    (entry,) = (tmp_path / "meshes").glob("maple-*.npz")
+
+    def equal(a, b):
+        for k in ("vertices", "faces", "normals", "uvs", "texture"):
+            x, y = getattr(a, k), getattr(b, k)
+            assert (x is None and y is None) or (x.dtype == y.dtype and np.array_equal(x, y)), k
+        assert (a.name, a.double_sided) == (b.name, b.double_sided)
+
+    equal(first, built)
+
+    def refuse(**kw):
+        raise AssertionError("built again although kept")
+
+    with monkeypatch.context() as m:
+        m.setitem(models._BUILDERS, "maple", refuse)  # the builder models.builtin_mesh calls
+        equal(models.model_mesh("maple", 0.1, 2), built)
+        with pytest.raises(AssertionError):
+            models.model_mesh("maple", 0.1, 3)  # another seed is another mesh
+    entry.write_bytes(b"PK\x03\x04 cut short")
+    again = models.model_mesh("maple", 0.1, 2)
+    said = [ln for ln in capsys.readouterr().err.splitlines() if "damaged mesh cache entry" in ln]
+    assert len(said) == 1 and entry.name in said[0]
+    equal(again, built)
+    equal(models.model_mesh("maple", 0.1, 2), built)  # replaced: read back whole

@@ -139,6 +139,28 @@ def test_paths_are_moved_onto_their_landings_by_a_smoothstep():
     assert np.allclose(Q[25, 0] - P[25, 0], 0.5 * D[0])  # half the offset half way (smoothstep)
 
 
+def test_the_sideways_speed_the_move_onto_a_landing_adds_is_measured_against_the_flows():
+    """A leaf carried sideways at 0.2 m/s while it falls, moved 0.5 m along x and 0.3 m along z onto
+    its landing over T = 30 frames (1 s): the smoothstep 3u^2 - 2u^3 adds |D_h| s'(u) / T sideways,
+    whose rms over the move is sqrt(6/5) |D_h| / T and whose peak is 1.5 |D_h| / T (analytic)."""
+    from featherfall.planning.oneair import GroupTask, landing_drift, onto_landings
+
+    F, fps, a, land = 60, 30.0, 10, 40
+    t = np.arange(F) / fps
+    P = np.zeros((F, 1, 3))
+    P[:, 0, 0] = 1.0 + 0.2 * t  # the flow's own sideways motion: 0.2 m/s along +x
+    P[:, 0, 1] = np.linspace(3, 0.02, F)
+    target = P[land, 0] + np.array([0.5, 0.0, -0.3])
+    task = GroupTask("g", "g", [0], np.array([a]), P[a, :], np.zeros((1, 3)), np.array([59]), target[None])
+    Q, _ = onto_landings(P, np.array([land]), task)
+    d = landing_drift(P, Q, np.array([land]), task, fps)
+    dh, T = np.hypot(0.5, 0.3), (land - a) / fps
+    assert abs(d["flow_rms_m_s"][0] - 0.2) < 1e-9
+    assert abs(d["added_rms_m_s"][0] - np.sqrt(1.2) * dh / T) < 0.02 * dh / T
+    assert abs(d["added_peak_m_s"][0] - 1.5 * dh / T) < 0.02 * dh / T
+    assert abs(d["ratio"][0] - d["added_rms_m_s"][0] / 0.2) < 1e-12
+
+
 def test_a_shared_group_is_one_flows_tracers_landed_exactly(leaf_db, lib):
     """The planned paths are the leaves traced through the chosen flow (an independent loop over
     Flow.steps with the tracer model, one leaf at a time) plus the smoothstep onto the landing."""
@@ -201,6 +223,12 @@ def test_the_group_moves_like_one_air(leaf_db, lib, monkeypatch):
     e = shared.report["shared_air"][0]
     assert e["planned"] and e["objects"] == 8 and e["simulations"] == [10, 11] and e["simulation"] in (10, 11)
     assert 0 <= e["symmetry"] < 8 and e["variants_tried"] == 2 * 8 * 4 and e["style_deficit"] <= e["style_accept"]
+    # the sideways speed the move onto the landings adds, against the flow's own, per leaf and over the group
+    added = [q["added_sideways_rms_m_s"] for q in shared.report["rrt"]]
+    flow = [q["flow_sideways_rms_m_s"] for q in shared.report["rrt"]]
+    side = e["sideways"]
+    assert side["added_rms_m_s"]["max"] == max(added) and side["flow_rms_m_s"]["median"] == np.median(flow)
+    assert side["ratio"]["max"] == max(a / f for a, f in zip(added, flow)) and side["added_peak_m_s"] >= max(added)
     json.dumps(shared.report)  # report.json holds it as it is
     assert all(q["planner"] == "shared_air" for q in shared.report["rrt"])
     own = plan_scene(_scene(leaves_scene(count=8, air="own")), None, workers=1, time_limit=2.0)

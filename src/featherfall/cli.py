@@ -277,9 +277,13 @@ def plan(
     _warn_contact(scene, r)
     for e in r.get("shared_air") or []:
         if e["planned"]:
+            side = e.get("sideways") or {}
+            added = (f", which adds {side['added_rms_m_s']['median']:.2f} m/s sideways (rms, median; the flow's own "
+                     f"{side['flow_rms_m_s']['median']:.2f} m/s: ratio {side['ratio']['median']:.2f}, at most "
+                     f"{side['ratio']['max']:.2f})") if side else ""
             typer.echo(f"group {e['group']!r}: carried by one air, the database's simulation {e['simulation']} "
                        f"(symmetry {e['symmetry']}, {e['shift_frames']} frames later), moved onto the landings by "
-                       f"{e['offset_rms_m']:.2f} m rms")
+                       f"{e['offset_rms_m']:.2f} m rms{added}")
         else:
             typer.echo(f"warning: {scene}: group {e['group']!r}: {e['reason']}; planned object by object", err=True)
     typer.echo(f"wrote {npz} and {rep}: {r['objects']} objects, status {r['status']}, "
@@ -810,6 +814,15 @@ def inspect_cmd(
             con.print(f"{n}: largest acceleration {peak['value_m_s2']:.3g} m/s² at frame {peak['frame']} of "
                       f"{peak['object']} (limit {peak['limit_m_s2']:.3g} m/s², 3 g; touchdowns left out: "
                       f"{peak['exempt_frames']} frames)")
+        for e in sec.get("shared_air") or []:
+            side = e.get("sideways")
+            if e.get("planned") and side:
+                con.print(f"{n}: group {e['group']!r} carried by one air (simulation {e['simulation']}): moved onto its "
+                          f"landings by {e['offset_rms_m']:.2f} m rms (at most {e['offset_max_m']:.2f} m), adding "
+                          f"{side['added_rms_m_s']['median']:.2f} m/s sideways (rms, median; at most "
+                          f"{side['added_rms_m_s']['max']:.2f}, peak {side['added_peak_m_s']:.2f}) to the flow's own "
+                          f"{side['flow_rms_m_s']['median']:.2f} m/s: ratio {side['ratio']['median']:.2f} (at most "
+                          f"{side['ratio']['max']:.2f})")
         contact = sec.get("contact")
         if contact:
             from .motion.contact import describe

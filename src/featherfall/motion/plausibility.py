@@ -448,12 +448,10 @@ _PART_ARRAYS = ("speed", "descent", "climbing", "curvature", "acceleration")
 
 
 def reference_cache_dir() -> Path:
-    """Where database references are kept between runs: FEATHERFALL_CACHE_DIR, else
-    $XDG_CACHE_HOME/featherfall, else ~/.cache/featherfall."""
-    if os.environ.get("FEATHERFALL_CACHE_DIR"):
-        return Path(os.environ["FEATHERFALL_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "featherfall"
+    """Where database references are kept between runs (:func:`featherfall.cache.cache_dir`)."""
+    from ..cache import cache_dir
+
+    return cache_dir()
 
 
 def _reference_key(path: str) -> str:
@@ -932,6 +930,8 @@ def inspect(target: str | Path, scene_path: str | Path | None = None, db_path: s
         from .contact import measure_contact_file
 
         entry["contact"] = measure_contact_file(f, scene)
+        if f.name == "plan.npz" and report.get("shared_air"):
+            entry["shared_air"] = report["shared_air"]  # groups carried by one air: the move onto the landings
         if f.name == "optimized.npz" and (report.get("optimization") or {}).get("field"):
             entry["field"] = report["optimization"]["field"]
         out[f.name] = entry

@@ -181,6 +181,38 @@ def onto_landings(P: np.ndarray, L: np.ndarray, task: GroupTask) -> tuple[np.nda
     return Q, D
 
 
+def landing_drift(P: np.ndarray, Q: np.ndarray, L: np.ndarray, task: GroupTask, fps: float) -> dict:
+    """What the move onto the landings (:func:`onto_landings`) adds to the flow's motion, per object
+    while it is carried (release to landing): the horizontal ("sideways") speed of Q − P, against
+    the flow's own horizontal speed along the traced path P.  Returns per-object arrays
+    ``added_peak_m_s``, ``added_rms_m_s``, ``flow_rms_m_s`` and ``ratio`` = added rms / flow rms
+    (0 where the flow does not move sideways and nothing is added)."""
+    n = P.shape[1]
+    peak, rms_add, rms_flow = np.zeros(n), np.zeros(n), np.zeros(n)
+    for i in range(n):
+        a, b = int(task.start_frames[i]), int(L[i])
+        if b <= a:
+            continue
+        d = np.diff((Q - P)[a:b + 1, i, :], axis=0) * fps
+        v = np.diff(P[a:b + 1, i, :], axis=0) * fps
+        dh = np.hypot(d[:, 0], d[:, 2])
+        vh = np.hypot(v[:, 0], v[:, 2])
+        peak[i], rms_add[i], rms_flow[i] = dh.max(), np.sqrt(np.mean(dh ** 2)), np.sqrt(np.mean(vh ** 2))
+    ratio = np.divide(rms_add, rms_flow, out=np.where(rms_add > 0, np.inf, 0.0), where=rms_flow > 0)
+    return {"added_peak_m_s": peak, "added_rms_m_s": rms_add, "flow_rms_m_s": rms_flow, "ratio": ratio}
+
+
+def drift_summary(drift: dict) -> dict:
+    """The report's figures of a :func:`landing_drift`: over the group's objects, the sideways speed
+    the move onto the landings adds (rms: median and largest; peak: largest), the flow's own
+    sideways speed (rms: median), and their ratio (median and largest)."""
+    a, f, r = drift["added_rms_m_s"], drift["flow_rms_m_s"], drift["ratio"]
+    return {"added_rms_m_s": {"median": float(np.median(a)), "max": float(a.max())},
+            "added_peak_m_s": float(drift["added_peak_m_s"].max()),
+            "flow_rms_m_s": {"median": float(np.median(f))},
+            "ratio": {"median": float(np.median(r)), "max": float(r.max())}}
+
+
 def plan_shared_group(scene, group, db, lib, *, accept: float = 1.0, simulations=None) -> tuple[list, dict]:
     """Plan ``group``'s objects in one air (module docstring), trying the database's
     ``simulations`` (default :func:`free_simulations`).  Returns (object plans in the group's
@@ -240,21 +272,21 @@ def plan_shared_group(scene, group, db, lib, *, accept: float = 1.0, simulations
             if best is None or rank < best[0]:
                 best = (rank, {"simulation": int(sim), "symmetry": int(fits[g]), "shift_frames": int(shift),
                                "style_deficit": deficit, "offset_rms_m": rms, "offset_max_m": float(off.max())},
-                        Q, L[vi].copy(), A[:, vi].copy(), off)
+                        Q, L[vi].copy(), A[:, vi].copy(), off, landing_drift(P[:, vi], Q, L[vi], task, scene.fps))
     entry = {"group": group.name, "objects": len(objs), "simulations": [int(s) for s in sims],
              "variants_tried": tried, "variants_counted": counted}
     if best is None:
         entry.update({"planned": False, "seconds": time.perf_counter() - t0,
                       "reason": "no flow lands every object by its keyframe clear of the obstacles"})
         return [], entry
-    _, choice, Q, Ls, Ann, off = best
+    _, choice, Q, Ls, Ann, off, drift = best
     from ..motion.coherence import pair_velocity_differences
 
     live = np.zeros(Q.shape[:2], bool)
     for i in range(len(objs)):
         live[task.start_frames[i]:Ls[i], i] = True
     pairs = pair_velocity_differences(Q, np.gradient(Q, 1.0 / scene.fps, axis=0), live, edges=(0.0, 0.5))
-    entry.update({"planned": True, **choice, "style_accept": accept,
+    entry.update({"planned": True, **choice, "style_accept": accept, "sideways": drift_summary(drift),
                   "pairs_within_0.5_m": {"rms_m_s": pairs["rms_m_s"][0], "pairs": pairs["pairs"][0]},
                   "seconds": time.perf_counter() - t0})
     plans = []
@@ -266,6 +298,8 @@ def plan_shared_group(scene, group, db, lib, *, accept: float = 1.0, simulations
         portion = {"object": o.name, "portion": 0, "frames": [fa, fb], "landing": True, "landed_frame": land,
                    "status": "reached", "planner": "shared_air", "group": group.name,
                    "offset_m": float(off[i]),
+                   "added_sideways_rms_m_s": float(drift["added_rms_m_s"][i]),
+                   "flow_sideways_rms_m_s": float(drift["flow_rms_m_s"][i]),
                    "collision_free": True}
         plans.append(ObjectPlan(o.name, Q[:, i].copy(), ann, [portion],
                                 resting_frames(Q[:, i], ground, o.clearance, scene.obstacles)))
