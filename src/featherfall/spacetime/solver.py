@@ -803,12 +803,13 @@ def air_stage_on(opts: OptimiseOptions, scene) -> bool:
 def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, *,
              progress: Callable[[dict], None] | None = None, stop: Callable[[], bool] = lambda: False,
              resume: "SolverState | None" = None,
+             on_iterate: Callable[[np.ndarray, np.ndarray, int], None] | None = None,
              on_state: Callable[["SolverState"], None] | None = None,
              style: Callable[[np.ndarray], float] | None = None) -> OptimiseResult:
     """Run the alternating optimisation (§5) from the plan, or from ``resume``: a
     :class:`~featherfall.spacetime.checkpoint.SolverState` taken by an earlier run of the same
     problem and options, from which this run goes on exactly as that run did (bit for bit).
-    ``on_state(state)`` sees the whole state at every boundary between stages (checkpoints; the
+    ``on_iterate(X, V, outer)`` sees every accepted iterate; ``on_state(state)`` sees the whole state at every boundary between stages (checkpoints; the
     result's ``state`` is the last one).  Ctrl-C (in the main thread) ends the run at the next
     check between steps and returns the last accepted iterate with ``interrupted`` set; a second
     Ctrl-C stops at once.  ``style`` (the
@@ -863,6 +864,8 @@ def optimise(problem: OptimisationProblem, opts: OptimiseOptions | None = None, 
         if progress:
             progress({"iteration": state["n"], "outer": state["outer"], "cost": float(e), **parts,
                       "constraint_error": err})
+        if on_iterate and not begin:
+            on_iterate(Xc, Vc, state["outer"])
 
     obj: Objective | None = None
     totals: _Totals | None = None
