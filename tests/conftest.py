@@ -6,14 +6,13 @@ from pathlib import Path
 import pytest
 
 if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
-    # several test processes share the cores: one Numba thread each, in this process and in the
-    # commands it starts (two processes of two spinning threads on two cores ran the CLI tests
-    # 10x slower than alone).  The pool keeps its size, so the tests that compare thread counts
-    # still set two threads themselves.
+    # several test processes share the cores: one Numba thread each (two processes of two
+    # spinning threads on two cores ran the CLI tests 10x slower than alone).  The pool keeps its
+    # size, so the tests that compare thread counts still set two threads themselves.  (Setting
+    # NUMBA_NUM_THREADS here instead clashes with the pool once a kernel compiles in this process.)
     import numba
 
     numba.set_num_threads(1)
-    os.environ["NUMBA_NUM_THREADS"] = "1"
 
 ROOT = Path(__file__).resolve().parents[1]
 
